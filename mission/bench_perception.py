@@ -18,7 +18,6 @@ import time
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from mission.cli_common import command_parser, run_cli
 from mission.perception import PointMap, observe, points_within
@@ -31,6 +30,16 @@ TARGET_RATE = 2.6e6
 TARGET_RATIO = 0.5
 TARGET_OBSERVE_MS = 5.0
 TARGET_BYTES = 48.0
+
+
+def cKDTree(points: np.ndarray):
+    """scipy's cKDTree, imported only when the baseline runs (scipy comes with the ``sim`` extra, not the core)."""
+    try:
+        from scipy.spatial import cKDTree as tree
+    except ImportError:
+        raise SystemExit("aerolidar bench perception: the cKDTree baseline needs scipy "
+                         "(pip install \"aerolidar[sim]\" or pip install scipy)") from None
+    return tree(points)
 
 
 def vlp16_rays(n_azimuths: int = SCAN_AZIMUTHS) -> np.ndarray:
@@ -180,7 +189,7 @@ def bench_observe(plan: _Plan, reps: int = 21) -> dict:
             "speedup": float(np.median(base) / np.median(ours))}
 
 
-def _observe_kdtree(tree: cKDTree, points: np.ndarray, x: np.ndarray, n: int, m: int, c_range: float):
+def _observe_kdtree(tree, points: np.ndarray, x: np.ndarray, n: int, m: int, c_range: float):
     """Baseline observation: a ball query on a prebuilt tree, then vectorised numpy binning."""
     d = points[tree.query_ball_point(x, c_range)] - x
     r = np.sqrt((d ** 2).sum(-1))

@@ -5,7 +5,8 @@ in radians: body FRD → local NED as R = Rz(yaw)·Ry(pitch)·Rx(roll)), both st
 ``time_boot_ms`` converted to seconds. :meth:`PoseBuffer.position_at` interpolates linearly and, past
 the newest sample, extrapolates with the newest velocity; :meth:`PoseBuffer.rotation_at` uses
 spherical linear interpolation and holds the newest attitude past the end. Thread-safe: the MAVLink
-receiver adds while the mission loop reads.
+receiver adds while the mission loop reads. Quaternions are (x, y, z, w), scalar last as in scipy's
+``Rotation.as_quat``; plain numpy (the tests check it against scipy), so the flight path needs no scipy.
 """
 from __future__ import annotations
 
@@ -13,12 +14,28 @@ import bisect
 import threading
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 
 def euler_to_matrix(roll_rad: float, pitch_rad: float, yaw_rad: float) -> np.ndarray:
-    """(3, 3) body FRD → NED rotation of MAVLink's ATTITUDE angles."""
-    return Rotation.from_euler("ZYX", [yaw_rad, pitch_rad, roll_rad]).as_matrix()
+    """(3, 3) body FRD → NED rotation of MAVLink's ATTITUDE angles: Rz(yaw)·Ry(pitch)·Rx(roll)."""
+    cr, sr = np.cos(roll_rad), np.sin(roll_rad)
+    cp, sp = np.cos(pitch_rad), np.sin(pitch_rad)
+    cy, sy = np.cos(yaw_rad), np.sin(yaw_rad)
+    return np.array([[cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
+                     [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
+                     [-sp, cp * sr, cp * cr]], dtype=np.float64)
+
+
+def euler_to_quat(rpy_rad: np.ndarray) -> np.ndarray:
+    """(K, 4) unit quaternions (x, y, z, w) of (K, 3) roll, pitch, yaw: q = q_z(yaw)·q_y(pitch)·q_x(roll)."""
+    half = 0.5 * np.asarray(rpy_rad, dtype=np.float64).reshape(-1, 3)
+    c, s = np.cos(half), np.sin(half)
+    cr, cp, cy = c[:, 0], c[:, 1], c[:, 2]
+    sr, sp, sy = s[:, 0], s[:, 1], s[:, 2]
+    return np.stack([sr * cp * cy - cr * sp * sy,
+                     cr * sp * cy + sr * cp * sy,
+                     cr * cp * sy - sr * sp * cy,
+                     cr * cp * cy + sr * sp * sy], axis=1)
 
 
 class NoPoseError(RuntimeError):
@@ -116,7 +133,7 @@ class PoseBuffer:
                 hi = min(bisect.bisect_left(self._at, float(t.max())) + 2, hi)
             at = np.array(self._at[lo:hi])
             att = np.array(self._att[lo:hi])
-        quats = Rotation.from_euler("ZYX", att[:, ::-1]).as_quat()      # (K, 4) x, y, z, w
+        quats = euler_to_quat(att)                                       # (K, 4) x, y, z, w
         if len(at) == 1:
             return np.repeat(quats[:1], len(t), axis=0)
         return _slerp(at, quats, t)

@@ -25,12 +25,12 @@ import math
 from dataclasses import dataclass, field
 from typing import NamedTuple
 
-import numba
 import numpy as np
 
 from mission.config import LidarConfig
 from mission.lidar_models import (VELODYNE_FIRING_S, VELODYNE_SEQUENCE_S, BeamPattern, beam_directions,
                                   beam_origins, beam_pattern)
+from mission.perception._clib import lib_nogil as _lib, ptr
 
 PACKET_SIZE = 1206
 BLOCKS_PER_PACKET = 12
@@ -179,9 +179,11 @@ _MODE_BYTES = frozenset(RETURN_MODES.values())
 
 
 @functools.lru_cache(maxsize=32)
-def _slot_layout(product_id: int, period_s: float, offsets: bytes) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+def _slot_layout(product_id: int, period_s: float, offsets: bytes
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, float, int, int]:
     """(384,) channel, (384,) slot time after the packet timestamp, (12, 32) slot time after its block's
-    first firing, and the time from block 0 to block 11."""
+    first firing, the time from block 0 to block 11, and the data addresses of the two time arrays
+    (read-only, kept alive by this cache entry) for the decode kernel."""
     fmt = FORMATS[product_id]
     slot = np.arange(BLOCKS_PER_PACKET * SLOTS_PER_BLOCK)
     block, j = slot // SLOTS_PER_BLOCK, slot % SLOTS_PER_BLOCK
@@ -190,9 +192,10 @@ def _slot_layout(product_id: int, period_s: float, offsets: bytes) -> tuple[np.n
     dt = seq * period_s + np.frombuffer(offsets, dtype=np.float64)[channel]
     block_t = np.arange(BLOCKS_PER_PACKET) * fmt.sequences_per_block * period_s
     rel = (dt - np.repeat(block_t, SLOTS_PER_BLOCK)).reshape(BLOCKS_PER_PACKET, SLOTS_PER_BLOCK)
+    dt, rel = np.ascontiguousarray(dt, np.float64), np.ascontiguousarray(rel, np.float64)
     for a in (channel, dt, rel):
         a.setflags(write=False)
-    return channel, dt, rel, float(block_t[-1] - block_t[0])
+    return channel, dt, rel, float(block_t[-1] - block_t[0]), dt.ctypes.data, rel.ctypes.data
 
 
 def _timing(fmt: PacketFormat, pattern: BeamPattern | None) -> tuple[float, bytes]:
@@ -223,43 +226,21 @@ def decode_packet(data, pattern: BeamPattern | None = None) -> PacketPoints:
     if product not in FORMATS or mode not in _MODE_BYTES or ts >= HOUR_US:
         parse_packet(data)
     fmt = FORMATS[product]
-    channel, dt, rel, span_t = _slot_layout(product, *_timing(fmt, pattern))
+    channel, dt, rel, span_t, dt_at, rel_at = _slot_layout(product, *_timing(fmt, pattern))
     n = BLOCKS_PER_PACKET * SLOTS_PER_BLOCK
     az, rng = np.empty(n), np.empty(n, dtype=np.float32)
     inten, t = np.empty(n, dtype=np.uint8), np.empty(n)
-    code = _decode_core(np.frombuffer(data, dtype=np.uint8), rel.ravel(), dt, span_t, fmt.distance_unit_m,
-                        ts * 1e-6, az, rng, inten, t)
+    # decode_packet in mission/perception/_kernels.c reads the packet in place (bytes as they are, any other
+    # buffer through a uint8 view): azimuth ((a_b + rate·rel) mod 36000)·π/18000 with rate = ((a_11 − a_0)
+    # mod 36000)/span_t, range distance·unit as float32 (NaN for 0), time ts + dt
+    buf = data if type(data) is bytes else np.frombuffer(data, dtype=np.uint8)
+    code = _lib.decode_packet(buf if type(buf) is bytes else ptr(buf, np.uint8), rel_at, dt_at, span_t,
+                              fmt.distance_unit_m, ts * 1e-6, ptr(az, np.float64, True), ptr(rng, np.float32, True),
+                              ptr(inten, np.uint8, True), ptr(t, np.float64, True))
     if code:
         parse_packet(data)                                   # a bad flag or azimuth: the precise error
     return PacketPoints(channel=channel.copy(), azimuth_rad=az, range_m=rng, intensity=inten, time_s=t,
                         product_id=product, return_mode=mode)
-
-
-@numba.njit(cache=True, nogil=True)
-def _decode_core(buf, rel, dt, span_t, unit, ts_s, az_out, rng_out, int_out, t_out):  # pragma: no cover
-    """Fill the (384,) outputs from the packet bytes; returns 0, or 1 for a bad block flag or azimuth."""
-    for b in range(BLOCKS_PER_PACKET):
-        o = 100 * b
-        if buf[o] != 0xFF or buf[o + 1] != 0xEE:
-            return 1
-        if (np.int64(buf[o + 2]) | (np.int64(buf[o + 3]) << 8)) >= 36000:
-            return 1
-    a0 = np.int64(buf[2]) | (np.int64(buf[3]) << 8)
-    a11 = np.int64(buf[1102]) | (np.int64(buf[1103]) << 8)
-    rate = ((a11 - a0) % 36000) / span_t                  # 0.01° per second
-    k = 0
-    for b in range(BLOCKS_PER_PACKET):
-        o = 100 * b
-        a = np.float64(np.int64(buf[o + 2]) | (np.int64(buf[o + 3]) << 8))
-        for j in range(SLOTS_PER_BLOCK):
-            q = o + 4 + 3 * j
-            d = np.int64(buf[q]) | (np.int64(buf[q + 1]) << 8)
-            az_out[k] = ((a + rate * rel[k]) % 36000.0) * _CDEG_TO_RAD
-            rng_out[k] = d * unit if d > 0 else np.nan
-            int_out[k] = buf[q + 2]
-            t_out[k] = ts_s + dt[k]
-            k += 1
-    return 0
 
 
 def default_pattern(product_id: int) -> BeamPattern:

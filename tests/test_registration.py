@@ -6,7 +6,7 @@ import pytest
 
 from mission.config import LidarConfig
 from mission.lidar_models import beam_directions, mount_transform
-from mission.pose_buffer import NoPoseError, PoseBuffer, euler_to_matrix
+from mission.pose_buffer import NoPoseError, PoseBuffer, _quat_to_matrix, euler_to_matrix, euler_to_quat
 from mission.registration import LidarClock, register
 
 V = np.array([5.0, 1.0, -0.5])          # m/s NED
@@ -46,6 +46,49 @@ def test_pose_buffer_empty_and_history():
     fill(buf, 0.0, 5.0)
     t_first = buf._pt[0]
     assert t_first >= 5.0 - 1.0 - 0.05
+
+
+def _random_attitudes(rng, k: int) -> np.ndarray:
+    """(k, 3) roll, pitch, yaw: any angles, pitch up to and including ±90° (gimbal lock)."""
+    rpy = rng.uniform(-np.pi, np.pi, (k, 3))
+    rpy[:, 1] = rng.uniform(-np.pi / 2, np.pi / 2, k)
+    rpy[:4, 1] = [np.pi / 2, -np.pi / 2, 0.0, np.pi / 2 - 1e-9]
+    return rpy
+
+
+def test_euler_and_quaternions_equal_scipy():
+    """The numpy attitude maths (no scipy on the companion) against scipy's Rotation, which stays a dev dependency."""
+    Rotation = pytest.importorskip("scipy.spatial.transform").Rotation
+    rpy = _random_attitudes(np.random.default_rng(5), 2000)
+    ref = Rotation.from_euler("ZYX", rpy[:, ::-1])
+    np.testing.assert_allclose(np.stack([euler_to_matrix(*a) for a in rpy]), ref.as_matrix(), rtol=0, atol=2e-15)
+    q = euler_to_quat(rpy)
+    np.testing.assert_allclose(q, ref.as_quat(), rtol=0, atol=1e-15)      # same sign convention too
+    np.testing.assert_allclose(np.linalg.norm(q, axis=1), 1.0, rtol=0, atol=1e-15)
+    np.testing.assert_allclose(_quat_to_matrix(q), ref.as_matrix(), rtol=0, atol=2e-15)
+
+
+def test_attitude_interpolation_equals_scipy_slerp():
+    """rotation_at / rotate_at between samples equal scipy's Slerp (the short way round, across yaw ±π),
+    hold the first and the newest attitude outside the samples."""
+    transform = pytest.importorskip("scipy.spatial.transform")
+    rng = np.random.default_rng(6)
+    times = np.cumsum(rng.uniform(0.005, 0.05, 60))
+    rpy = np.cumsum(rng.normal(0.0, 0.4, (60, 3)), axis=0)        # wanders over ±π many times
+    rpy[:, 1] = np.clip(rpy[:, 1], -1.5, 1.5)
+    buf = PoseBuffer(history_s=100.0)
+    for t, a in zip(times, rpy):
+        buf.add_attitude(t, *a)
+    ref = transform.Slerp(times, transform.Rotation.from_euler("ZYX", rpy[:, ::-1]))
+    t = np.concatenate([rng.uniform(times[0], times[-1], 500), times])
+    np.testing.assert_allclose(buf.rotation_at(t), ref(t).as_matrix(), rtol=0, atol=1e-12)
+    v = rng.normal(size=(len(t), 3))
+    np.testing.assert_allclose(buf.rotate_at(t, v), ref(t).apply(v), rtol=0, atol=1e-12)
+    # a span inside one pair of samples uses only the samples around it, with the same result
+    inner = np.linspace(times[30], times[31], 7)
+    np.testing.assert_allclose(buf.rotation_at(inner), ref(inner).as_matrix(), rtol=0, atol=1e-12)
+    outside = np.array([times[0] - 1.0, times[-1] + 1.0])
+    np.testing.assert_allclose(buf.rotation_at(outside), ref(times[[0, -1]]).as_matrix(), rtol=0, atol=1e-12)
 
 
 def _scan_of_planes(mount, t0: float, duration_s: float, n: int, rng):

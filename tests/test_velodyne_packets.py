@@ -208,3 +208,42 @@ def test_corrupt_packets_raise_packet_error(room):
     sim32 = LidarSim(LidarConfig(model="vlp32c"), room, seed=0)
     with pytest.raises(PacketError, match="stream of 0x22"):
         asm.push(encode_packets(sim32.scan(static_pose(SENSOR), 0.0), sim32.pattern)[0])
+
+
+@pytest.mark.parametrize("model", ["vlp16", "vlp32c"])
+def test_packet_bytes_are_the_documented_record_layout(room, model):
+    """The encoder writes packets byte by byte; read back through the format's numpy record layout
+    (mission.velodyne.PACKET_DTYPE) every field is what the scan and the sim clock say, including channel
+    ids and ranges handed in as other integer and float types."""
+    from mission.velodyne import PACKET_DTYPE
+    sim = LidarSim(LidarConfig(model=model, range_noise_m=0.01, dropout=0.05), room, seed=3)
+    pat, unit = sim.pattern, UNIT_M[model]
+    n0, count = 3600 * 18000 - 700, 1500          # crosses the top of the hour on the sim clock
+    scan = sim.cast_sequences(static_pose(SENSOR), n0, count)
+    packets = encode_packets(scan, pat, return_mode="last")
+    S = 24 if model == "vlp16" else 12
+    spb = S // 12
+    rec = np.frombuffer(b"".join(packets), dtype=PACKET_DTYPE)
+    p_first = n0 // S
+    for k, r in enumerate(rec):
+        first_seq = (p_first + k) * S + np.arange(12) * spb
+        assert (r["blocks"]["flag"] == 0xEEFF).all()
+        az_deg = np.degrees((first_seq % pat.sequences_per_rotation) * pat.azimuth_step_rad)
+        assert r["blocks"]["azimuth"].tolist() == (np.rint(az_deg * 100).astype(int) % 36000).tolist()
+        t0 = (p_first + k) * S * pat.firing_period_s
+        assert int(r["timestamp"]) == int(np.rint((t0 % 3600.0) * 1e6)) % 3_600_000_000
+        assert r["return_mode"] == 0x38 and r["product"] == (0x22 if model == "vlp16" else 0x28)
+    dist = rec["blocks"]["returns"]["distance"].reshape(len(rec), -1)
+    refl = rec["blocks"]["returns"]["reflectivity"].reshape(len(rec), -1)
+    w = scan.sequence - p_first * S                 # brute force: every ray at its packet and slot
+    pk, k = w // S, w % S
+    slot = (k // spb) * 32 + (k % spb) * pat.channels + scan.channel
+    want = np.where(np.isfinite(scan.range_m), np.maximum(np.rint(scan.range_m.astype(np.float64) / unit), 1), 0)
+    assert dist[pk, slot].tolist() == want.astype(int).tolist()
+    assert refl[pk, slot].tolist() == np.where(want > 0, scan.intensity, 0).tolist()
+    filled = np.zeros(dist.shape, bool)
+    filled[pk, slot] = True
+    assert not dist[~filled].any() and not refl[~filled].any()     # slots no ray filled: no return
+    from dataclasses import replace
+    other = replace(scan, channel=scan.channel.astype(np.int64), range_m=scan.range_m.astype(np.float64))
+    assert encode_packets(other, pat, return_mode="last") == packets

@@ -5,7 +5,12 @@
 - :func:`observe`: the density and closeness matrices (Eq. 1-4).
 - :func:`point_reward`, :func:`step_reward`: the reward (Eq. 6-8).
 
-Pure numpy/numba; imports nothing from ``sim`` or ``policy``. Everything is NED metres.
+numpy plus one small C library, ``_kernels.c`` (the voxel hash of Algorithm 1, the block boxes of the
+range queries, the observation binning and the Velodyne packet decode), compiled when the package is
+installed (``pip install .`` or ``pip install -e .``; setup.py) with ``-ffp-contract=off -fno-fast-math``
+so every float operation rounds as numpy's does (bit-for-bit results, :mod:`.exact`), and loaded with
+ctypes (:mod:`._clib`). No numba, no scipy: a companion computer installs only numpy for this.
+Imports nothing from ``sim`` or ``policy``. Everything is NED metres.
 """
 from mission.perception.neighbourhood import points_within, within_indices
 from mission.perception.observation import observe

@@ -4,8 +4,9 @@ The reference that every result of this package must equal is plain float64 nump
 
     r = np.sqrt(((p - q) ** 2).sum(-1))        # (dx*dx + dy*dy) + dz*dz, then a correctly rounded sqrt
 
-The kernels compute the same ``d2 = (dx*dx + dy*dy) + dz*dz`` in the same order (numba without
-``fastmath`` neither reorders nor fuses into FMA). Because IEEE sqrt is correctly rounded it is
+The kernels (C, ``_kernels.c``) compute the same ``d2 = (dx*dx + dy*dy) + dz*dz`` in the same
+order; they are compiled with ``-ffp-contract=off -fno-fast-math`` (setup.py), so the compiler neither
+reorders nor fuses into FMA (GCC would fuse by default on aarch64). Because IEEE sqrt is correctly rounded it is
 monotone, so ``sqrt(d2) >= δ`` holds exactly for ``d2`` in ``[t, inf)`` where ``t`` is the smallest
 double with ``sqrt(t) >= δ``; likewise ``sqrt(d2) <= R`` holds exactly for ``d2 <= t'`` with ``t'`` the
 largest double with ``sqrt(t') <= R``. Comparing ``d2`` to these thresholds gives the reference's answer

@@ -10,105 +10,53 @@ from __future__ import annotations
 
 import math
 
-import numba
 import numpy as np
 
 from mission.config import c_max
 from mission.perception import blocks
+from mission.perception._clib import lib, ptr
 from mission.perception.exact import max_d2_at_most
 from mission.perception.neighbourhood import as_position, candidate_blocks, check_map
 from mission.perception.pointmap import PointMap
 
 
+# The kernels are in C (_kernels.c: fast_atan2, row_of, bin_points); this is what they assume.
 # atan on [0, 1] as x·P(x²), |error| ≤ 1e-5 rad (Abramowitz & Stegun 4.4.47); checked in the tests.
-_A = (0.9998660, -0.3302995, 0.1801410, -0.0851330, 0.0208351)
-ATAN_ERROR_BOUND = 3e-5  # what the row decision assumes, 3× the polynomial's bound
+_A = (0.9998660, -0.3302995, 0.1801410, -0.0851330, 0.0208351)   # as A0..A4 in _kernels.c
+ATAN_ERROR_BOUND = 3e-5  # what the row decision assumes, 3× the polynomial's bound (also in _kernels.c)
 
 
-@numba.njit(cache=True, error_model="numpy", inline="always")
-def fast_atan2(y, x):
+def fast_atan2(y: float, x: float) -> float:
     """atan2(y, x) within ATAN_ERROR_BOUND (exact at the origin)."""
-    ax = abs(x)
-    ay = abs(y)
-    if ax == 0.0 and ay == 0.0:
-        return math.atan2(y, x)
-    swap = ay > ax
-    a = ax / ay if swap else ay / ax
-    a2 = a * a
-    p = _A[4]
-    p = p * a2 + _A[3]
-    p = p * a2 + _A[2]
-    p = p * a2 + _A[1]
-    p = p * a2 + _A[0]
-    t = a * p
-    if swap:
-        t = 0.5 * math.pi - t
-    if x < 0.0:
-        t = math.pi - t
-    return math.copysign(t, y)
+    return lib.fast_atan2(float(y), float(x))
 
 
-@numba.njit(cache=True, error_model="numpy", inline="always")
-def row_of(dn, de, n, w, inv_w, margin):
+def row_of(dn: float, de: float, n: int, w: float, inv_w: float, margin: float) -> int:
     """1-based row ``ceil((atan2(de, dn) + π)/w)`` before clamping, exactly as that formula gives it.
 
     A fast atan2 decides unless it lies within its error bound of a bin edge; there the exact
-    ``math.atan2`` decides.
+    ``atan2`` decides.
     """
-    q = (fast_atan2(de, dn) + math.pi) * inv_w
-    i = math.ceil(q - margin)
-    if i != math.ceil(q + margin):
-        i = math.ceil((math.atan2(de, dn) + math.pi) / w)
-    return i
+    return lib.row_of(float(dn), float(de), int(n), float(w), float(inv_w), float(margin))
 
 
-@numba.njit(cache=True, error_model="numpy", inline="always")
-def col_of(dd, r, m, wv):
-    """0-based column: ``ceil((v + 2)/(4/m))`` with v = 2·up/r (up = −dd), clamped; r = 0 → v = 0."""
-    v = 0.0 if r == 0.0 else 2.0 * (-dd) / r
-    return min(max(math.ceil((v + 2.0) / wv), 1), m) - 1
-
-
-@numba.njit(cache=True, error_model="numpy")
 def _bin(pts, n_pts, cand, x, y, z, max_d2, n, m, count, min_r):
     """Accumulate count and min r per cell over the candidate blocks' points within range.
 
     Map points are spatially coherent, so most points share the previous point's row: that is
     certified by two cross products with the row's edge directions (the point must lie inside the
     wedge by more than 1e-9 rad, far beyond the rounding of the reference formula, which needs
-    n ≥ 3 so a wedge is under π wide); otherwise :func:`row_of` computes it.
+    n ≥ 3 so a wedge is under π wide); otherwise :func:`row_of` computes it. Columns are
+    ``ceil((v + 2)/(4/m))`` with v = 2·up/r (up = −down), clamped; r = 0 gives u = 0, v = 0.
     """
-    w = 2.0 * math.pi / n
-    inv_w = 1.0 / w
-    wv = 4.0 / m
-    margin = 2.0 * ATAN_ERROR_BOUND / w + 1e-9
-    row0 = min(max(math.ceil((0.0 + math.pi) / w), 1), n) - 1   # r = 0: u = 0
-    prev = -1
-    lo_n = lo_e = hi_n = hi_e = 0.0
-    for b in cand:
-        stop = min((b + 1) * blocks.BLOCK, n_pts)
-        for k in range(b * blocks.BLOCK, stop):
-            dn = pts[k, 0] - x
-            de = pts[k, 1] - y
-            dd = pts[k, 2] - z
-            d2 = dn * dn + de * de + dd * dd
-            if d2 > max_d2:
-                continue
-            r = math.sqrt(d2)
-            h = 1e-9 * (abs(dn) + abs(de))
-            if r == 0.0:
-                i = row0
-            elif prev >= 0 and lo_n * de - lo_e * dn > h and hi_n * de - hi_e * dn < -h:
-                i = prev
-            else:
-                i = min(max(row_of(dn, de, n, w, inv_w, margin), 1), n) - 1
-                if n >= 3:
-                    prev = i
-                    lo_n, lo_e = math.cos(-math.pi + i * w), math.sin(-math.pi + i * w)
-                    hi_n, hi_e = math.cos(-math.pi + (i + 1) * w), math.sin(-math.pi + (i + 1) * w)
-            j = col_of(dd, r, m, wv)
-            count[i, j] += 1
-            min_r[i, j] = min(min_r[i, j], r)
+    if pts.ndim != 2 or pts.shape[1] != 3 or not 0 <= n_pts <= pts.shape[0]:
+        raise ValueError(f"_bin: pts must be (K, 3) holding at least {n_pts} points, got {pts.shape}")
+    if count.shape != (n, m) or min_r.shape != (n, m):
+        raise ValueError(f"_bin: count and min_r must be ({n}, {m})")
+    cand = blocks.check_blocks(cand, n_pts)
+    lib.bin_points(ptr(pts, np.float64), int(n_pts), ptr(cand, np.int64), cand.shape[0], float(x), float(y),
+                   float(z), float(max_d2), int(n), int(m), ptr(count, np.int64, True),
+                   ptr(min_r, np.float64, True))
 
 
 def observe(map_: PointMap, position: np.ndarray, n: int, m: int, c_range_m: float,
