@@ -411,8 +411,8 @@ def policy_check(spec: str, cfg: Config, decisions: int = 200) -> Check:
     try:
         pol = load_policy(spec, cfg)
     except PolicyLoadError as e:
-        return Check("policy", FAIL, str(e), "pass --policy greedy|random or an exported NAME.ts with NAME.json "
-                     "beside it (made by `aerolidar export`); copy both files to the companion")
+        return Check("policy", FAIL, str(e), "pass --policy greedy|random or an exported NAME (NAME.onnx and/or NAME.ts "
+                     "with NAME.json beside it, made by `aerolidar export`); copy them to the companion")
     p = cfg.perception
     obs = {"matrices": np.random.default_rng(0).random((2, p.n_rows, p.m_cols), dtype=np.float32),
            "position": np.zeros(3, np.float32)}

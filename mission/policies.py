@@ -5,10 +5,14 @@
   target by how little of the map lies around it (novelty), discounted like the reward by the
   target's distance from the origin, minus the times it has been there already, and skips moves
   whose corridor holds an observed point.
-* an exported network: ``NAME.ts`` (TorchScript, ``forward(matrices (B,2,n,m), position (B,3)) ->
-  Q (B,A)``) with ``NAME.json`` beside it (see ``policy/policy_file.py``). The spec must match the
-  config's observation shape, action set and perception/MDP settings, or :class:`PolicyLoadError`
-  names what differs. ``torch`` is imported only when such a file is loaded.
+* an exported network (``aerolidar export``, see ``policy/policy_file.py``): ``NAME.onnx`` (ONNX, inputs
+  ``matrices`` (B,2,n,m) and ``position`` (B,3), output Q (B,A); run by onnxruntime on one thread) and/or
+  ``NAME.ts`` (TorchScript, ``forward(matrices, position) -> Q``; run by torch), with ``NAME.json`` beside
+  them. Given ``NAME.onnx`` or ``NAME.ts`` that file is loaded; given the stem ``NAME`` or ``NAME.json``
+  the ONNX model is preferred when onnxruntime is installed (the ``companion`` extra), else TorchScript
+  when torch is (``companion-torch``). The spec must match the config's observation shape, action set
+  and perception/MDP settings, or :class:`PolicyLoadError` names what differs. ``onnxruntime`` or
+  ``torch`` is imported only when such a file is loaded, and only the one that runs it.
 
 Every policy also has ``preference(obs, context) -> list[int]``: its actions best first, which the
 safety layer uses to pick the best safe replacement.
@@ -135,14 +139,32 @@ class GreedyPolicy:
         return self.preference(obs, context)[0]
 
 
-class TorchScriptPolicy:
-    """An exported Q-network: the action is the argmax of its Q-values."""
+class _QPolicy:
+    """An exported Q-network: the action is the argmax of its Q-values (ties: the lower action)."""
 
-    def __init__(self, module, spec: dict, name: str):
-        self.module, self.spec, self.name = module, spec, name
+    runtime = ""
 
     def reset(self, seed: int | None = None) -> None:
         pass
+
+    def q_values(self, obs: dict[str, np.ndarray]) -> np.ndarray:  # pragma: no cover - overridden
+        raise NotImplementedError
+
+    def preference(self, obs: dict[str, np.ndarray], context: DecisionContext | None = None) -> list[int]:
+        q = self.q_values(obs)
+        return [int(a) for a in sorted(range(len(q)), key=lambda a: (-q[a], a))]
+
+    def act(self, obs: dict[str, np.ndarray], context: DecisionContext | None = None) -> int:
+        return self.preference(obs, context)[0]
+
+
+class TorchScriptPolicy(_QPolicy):
+    """An exported TorchScript Q-network run by torch."""
+
+    runtime = "torchscript"
+
+    def __init__(self, module, spec: dict, name: str):
+        self.module, self.spec, self.name = module, spec, name
 
     def q_values(self, obs: dict[str, np.ndarray]) -> np.ndarray:
         """(A,) Q-values of one observation."""
@@ -152,12 +174,25 @@ class TorchScriptPolicy:
         with torch.no_grad():
             return self.module(mat, pos).numpy()[0].astype(np.float64)
 
-    def preference(self, obs: dict[str, np.ndarray], context: DecisionContext | None = None) -> list[int]:
-        q = self.q_values(obs)
-        return [int(a) for a in sorted(range(len(q)), key=lambda a: (-q[a], a))]
 
-    def act(self, obs: dict[str, np.ndarray], context: DecisionContext | None = None) -> int:
-        return self.preference(obs, context)[0]
+class OnnxPolicy(_QPolicy):
+    """An exported ONNX Q-network run by an ``onnxruntime.InferenceSession`` (CPU, one thread)."""
+
+    runtime = "onnxruntime"
+
+    def __init__(self, session, spec: dict, name: str):
+        self.session, self.spec, self.name = session, spec, name
+        inputs = [i.name for i in session.get_inputs()]
+        wanted = list(spec.get("onnx_inputs") or ("matrices", "position"))
+        self._inputs = wanted if set(wanted) <= set(inputs) else inputs[:2]
+        self._output = session.get_outputs()[0].name
+
+    def q_values(self, obs: dict[str, np.ndarray]) -> np.ndarray:
+        """(A,) Q-values of one observation."""
+        mat = np.asarray(obs["matrices"], dtype=np.float32)[None]
+        pos = np.asarray(obs["position"], dtype=np.float32)[None]
+        q = self.session.run([self._output], {self._inputs[0]: mat, self._inputs[1]: pos})[0]
+        return np.asarray(q)[0].astype(np.float64)
 
 
 def _same(a, b) -> bool:
@@ -192,49 +227,104 @@ def check_policy_spec(spec: dict, cfg: Config, source: str) -> None:
         raise PolicyLoadError(f"{source} does not match this config: " + "; ".join(problems))
 
 
-def load_policy(spec: str, cfg: Config, seed: int | None = 0, torch_threads: int | None = 1) -> Policy:
-    """``"random"``, ``"greedy"`` or a path to ``NAME.ts`` (with ``NAME.json``) → a :class:`Policy`.
+RUNTIMES = {".onnx": ("onnxruntime", "companion"), ".ts": ("torch", "companion-torch")}
 
-    ``torch_threads``: for a network, ``torch.set_num_threads`` (process-wide). One thread is what the
-    controller wants: a small Q-network answers in well under a millisecond, where torch's default
-    thread pool on a busy companion computer takes 100 ms. ``None`` leaves torch's setting alone.
-    """
-    if spec == "random":
-        return RandomWalkPolicy(len(action_names(cfg.mdp.planar)), seed)
-    if spec == "greedy":
-        return GreedyPolicy(cfg)
+
+def _importable(module: str) -> bool:
+    import importlib.util
+    return importlib.util.find_spec(module) is not None
+
+
+def _first_line(e: Exception) -> str:
+    return str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+
+
+def _resolve(spec: str) -> pathlib.Path:
+    """The model file that ``spec`` (``NAME.onnx``, ``NAME.ts``, ``NAME.json`` or the stem ``NAME``) means."""
     path = pathlib.Path(spec)
-    if path.suffix != ".ts":
-        if path.with_suffix(".ts").is_file():
-            path = path.with_suffix(".ts")
-        else:
-            raise PolicyLoadError(f"policy {spec!r}: not one of {', '.join(BUILTIN)} and not an exported "
-                                  f"TorchScript file NAME.ts (export one with `aerolidar export`)")
-    if not path.is_file():
-        raise PolicyLoadError(f"policy file {path} not found")
-    js = path.with_suffix(".json")
-    if not js.is_file():
-        raise PolicyLoadError(f"policy spec {js} not found (an exported policy is NAME.ts with NAME.json beside it)")
+    if path.suffix in RUNTIMES:
+        if not path.is_file():
+            raise PolicyLoadError(f"policy file {path} not found")
+        return path
+    stem = path.with_suffix("") if path.suffix == ".json" else path
+    found = [stem.with_name(stem.name + sfx) for sfx in RUNTIMES if stem.with_name(stem.name + sfx).is_file()]
+    if not found:
+        if path.suffix == ".json" or stem.with_name(stem.name + ".json").is_file():
+            raise PolicyLoadError(f"policy {spec!r}: no exported model beside {stem.name}.json "
+                                  f"(expected {stem.name}.onnx or {stem.name}.ts, made by `aerolidar export`)")
+        raise PolicyLoadError(f"policy {spec!r}: not one of {', '.join(BUILTIN)} and not an exported "
+                              f"network NAME.onnx / NAME.ts (export one with `aerolidar export`)")
+    for model in found:                                   # ONNX first, then TorchScript
+        if _importable(RUNTIMES[model.suffix][0]):
+            return model
+    names = " or ".join(f"{m.name} needs {RUNTIMES[m.suffix][0]} (pip install \"aerolidar[{RUNTIMES[m.suffix][1]}]\")"
+                        for m in found)
+    raise PolicyLoadError(f"policy {spec!r}: no runtime for the exported network installed: {names}")
+
+
+def _onnx_session(path: pathlib.Path, threads: int):
     try:
-        meta = json.loads(js.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise PolicyLoadError(f"{js}: not valid JSON: {e}") from None
-    check_policy_spec(meta, cfg, str(js))
+        import onnxruntime as ort
+    except ImportError:
+        raise PolicyLoadError(f"policy {path}: an ONNX model needs onnxruntime "
+                              f"(pip install \"aerolidar[companion]\")") from None
+    opts = ort.SessionOptions()
+    opts.intra_op_num_threads, opts.inter_op_num_threads = threads, 1
+    opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+    opts.log_severity_level = 3                           # errors only: no warnings on the flight console
+    try:
+        return ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
+    except Exception as e:  # noqa: BLE001 - InvalidProtobuf, Fail, ...: the file is unusable
+        raise PolicyLoadError(f"policy file {path} is not a readable ONNX model: {_first_line(e)}") from None
+
+
+def _torchscript_module(path: pathlib.Path, threads: int | None):
     try:
         import torch
     except ImportError:
-        raise PolicyLoadError(f"policy {path}: loading a network needs torch (pip install torch)") from None
-    if torch_threads is not None:
-        torch.set_num_threads(int(torch_threads))
+        raise PolicyLoadError(f"policy {path}: a TorchScript network needs torch "
+                              f"(pip install \"aerolidar[companion-torch]\")") from None
+    if threads is not None:
+        torch.set_num_threads(int(threads))
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", DeprecationWarning)
             module = torch.jit.load(str(path), map_location="cpu")
         module.eval()
     except Exception as e:  # noqa: BLE001 - any failure to deserialise means the file is unusable
-        raise PolicyLoadError(f"policy file {path} is not a readable TorchScript module: "
-                              f"{str(e).splitlines()[0] if str(e) else type(e).__name__}") from None
-    pol = TorchScriptPolicy(module, meta, path.stem)
+        raise PolicyLoadError(f"policy file {path} is not a readable TorchScript module: {_first_line(e)}") from None
+    return module
+
+
+def load_policy(spec: str, cfg: Config, seed: int | None = 0, torch_threads: int | None = 1) -> Policy:
+    """``"random"``, ``"greedy"`` or an exported network → a :class:`Policy`.
+
+    A network is ``NAME.onnx`` (onnxruntime), ``NAME.ts`` (torch), or ``NAME`` / ``NAME.json``: the ONNX
+    model when onnxruntime is importable, else the TorchScript one when torch is; ``NAME.json`` must be
+    beside it and match ``cfg``.
+
+    ``torch_threads``: threads of the runtime. ONNX Runtime gets that many intra-op threads (one when
+    ``None``); torch gets ``torch.set_num_threads`` (process-wide; ``None`` leaves torch's setting alone).
+    One thread is what the controller wants: a small Q-network answers in well under a millisecond, where
+    a default thread pool on a busy companion computer takes 100 ms.
+    """
+    if spec == "random":
+        return RandomWalkPolicy(len(action_names(cfg.mdp.planar)), seed)
+    if spec == "greedy":
+        return GreedyPolicy(cfg)
+    path = _resolve(spec)
+    js = path.with_suffix(".json")
+    if not js.is_file():
+        raise PolicyLoadError(f"policy spec {js} not found (an exported policy is {path.name} with {js.name} beside it)")
+    try:
+        meta = json.loads(js.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise PolicyLoadError(f"{js}: not valid JSON: {e}") from None
+    check_policy_spec(meta, cfg, str(js))
+    if path.suffix == ".onnx":
+        pol: _QPolicy = OnnxPolicy(_onnx_session(path, 1 if torch_threads is None else int(torch_threads)), meta, path.stem)
+    else:
+        pol = TorchScriptPolicy(_torchscript_module(path, torch_threads), meta, path.stem)
     n_actions = len(action_names(cfg.mdp.planar))
     probe = {"matrices": np.zeros((2, cfg.perception.n_rows, cfg.perception.m_cols), np.float32),
              "position": np.zeros(3, np.float32)}
@@ -242,7 +332,7 @@ def load_policy(spec: str, cfg: Config, seed: int | None = 0, torch_threads: int
         q = pol.q_values(probe)
     except Exception as e:  # noqa: BLE001
         raise PolicyLoadError(f"policy {path} fails on an observation of shape (2, {cfg.perception.n_rows}, "
-                              f"{cfg.perception.m_cols}): {str(e).splitlines()[0]}") from None
+                              f"{cfg.perception.m_cols}): {_first_line(e)}") from None
     if q.shape != (n_actions,) or not np.all(np.isfinite(q)):
         raise PolicyLoadError(f"policy {path} returns Q-values of shape {q.shape} (finite: "
                               f"{bool(np.all(np.isfinite(q)))}), the config needs ({n_actions},)")

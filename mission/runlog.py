@@ -21,15 +21,32 @@ z = up**, metres from home (``summary.json`` says so in ``point_frame``). Everyt
 Kill-safety: the tlog, trajectory and LAS are appended and flushed every step, the Minari dataset,
 PLY and summary are replaced atomically every step, so a controller killed mid-flight leaves readable
 files that lose at most the step in progress. The LAZ and PNG are made when the run closes.
+
+A full disk (ENOSPC, EDQUOT, EFBIG, EIO: any ``OSError`` of a write) never stops the flight: a write that
+fails is undone (an appended file is cut back to its last whole record — the LAS header restored — and
+a replaced file keeps its previous version), the first failure is reported once (``RunLog.report``, a
+line on stderr by default, the controller's log in ``aerolidar fly``) and every one is counted in
+``summary.json`` (``log_errors``: per file, ``log_error``: the first message). Later writes are tried
+again, so logging resumes when space comes back (records that could not be written are lost; each LAS
+point keeps its step in ``point_source_id``). Each file stays readable by its library up to its last good
+step.
+
+Clocks: ``.tlog`` stamps are wall time carried forward by the monotonic clock from the log's start and
+never decrease (a wall-clock step, e.g. NTP, does not reorder the log); ``trajectory.csv`` keeps pose
+samples in increasing ``time_s`` (a sample older than the last one written — reordered UDP — is dropped
+and counted); ``duration_s`` and the controller's log lines use the monotonic clock.
 """
 from __future__ import annotations
 
+import errno
+import io
 import csv
 import json
 import os
 import pathlib
 import shutil
 import struct
+import sys
 import threading
 import time
 from dataclasses import dataclass, field
@@ -71,45 +88,123 @@ def ned_to_enu(points_ned: np.ndarray) -> np.ndarray:
 
 
 def _atomic_write_text(path: pathlib.Path, text: str) -> None:
+    """Write ``path`` through ``path.tmp`` + rename: on an OSError the old file stays and the tmp is removed."""
     tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
+    try:
+        tmp.write_text(text)
+        os.replace(tmp, path)
+    except OSError:
+        _unlink(tmp)
+        raise
+
+
+def _unlink(path: pathlib.Path) -> None:
+    try:
+        path.unlink()
+    except OSError:
+        pass
+
+
+class AppendFile:
+    """An append-only file written in whole records: :meth:`add` buffers, :meth:`flush` writes them.
+
+    When a write fails (disk full: ENOSPC, EFBIG, ...) the file is cut back to its size after the last
+    good flush and the buffered records are dropped, so it never ends in half a record; the error is
+    raised to the caller. Not thread-safe by itself.
+    """
+
+    def __init__(self, path: str | pathlib.Path, truncate: bool = False):
+        self.path = pathlib.Path(path)
+        self._fd = os.open(self.path, os.O_WRONLY | os.O_CREAT | (os.O_TRUNC if truncate else 0), 0o644)
+        self.size = os.fstat(self._fd).st_size            # bytes known good on disk
+        self._pending: list[bytes] = []
+        self.dropped = 0                                  # records lost to failed writes
+
+    @property
+    def closed(self) -> bool:
+        return self._fd < 0
+
+    def add(self, record: bytes) -> None:
+        if self._fd >= 0:
+            self._pending.append(record)
+
+    def flush(self) -> None:
+        if self._fd < 0 or not self._pending:
+            return
+        data, records = b"".join(self._pending), len(self._pending)
+        self._pending = []
+        done = 0
+        try:
+            while done < len(data):
+                done += os.pwrite(self._fd, memoryview(data)[done:], self.size + done)
+        except OSError:
+            self.dropped += records
+            try:
+                os.ftruncate(self._fd, self.size)
+            except OSError:
+                pass
+            raise
+        self.size += done
+
+    def close(self) -> None:
+        if self._fd < 0:
+            return
+        try:
+            self.flush()
+        finally:
+            os.close(self._fd)
+            self._fd = -1
 
 
 class TlogWriter:
     """A ``.tlog``: each message as an 8-byte big-endian µs timestamp followed by its wire bytes.
 
     This is the format of QGroundControl, MAVProxy and ``pymavlink.mavutil.mavlink_connection(path)``.
-    Thread-safe; flushed on :meth:`flush` and every ``flush_every`` messages.
+    Thread-safe; flushed on :meth:`flush` and every ``flush_every`` messages. The stamps never decrease:
+    by default wall time at the log's start plus the monotonic time since. A failed write never raises
+    (the link threads write here): it is passed to ``on_error(name, exc)`` and the file is cut back to
+    its last whole message.
     """
 
-    def __init__(self, path: str | pathlib.Path, flush_every: int = 50):
+    def __init__(self, path: str | pathlib.Path, flush_every: int = 50, on_error=None):
         self.path = pathlib.Path(path)
-        self._f = open(self.path, "ab")
+        self._f = AppendFile(self.path)
         self._lock = threading.Lock()
         self._n = 0
         self._flush_every = flush_every
+        self.on_error = on_error
+        self._wall0, self._mono0 = time.time(), time.monotonic()
+        self._last_usec = 0
 
     def write(self, msgbuf: bytes, unix_time_s: float | None = None) -> None:
         """Append one message's wire bytes (``msg.get_msgbuf()``)."""
-        usec = int((time.time() if unix_time_s is None else unix_time_s) * 1e6)
+        t = self._wall0 + (time.monotonic() - self._mono0) if unix_time_s is None else unix_time_s
         with self._lock:
             if self._f.closed:
                 return
-            self._f.write(struct.pack(">Q", usec) + bytes(msgbuf))
+            usec = max(int(t * 1e6), self._last_usec)
+            self._last_usec = usec
+            self._f.add(struct.pack(">Q", usec) + bytes(msgbuf))
             self._n += 1
             if self._n % self._flush_every == 0:
-                self._f.flush()
+                self._flush_locked()
+
+    def _flush_locked(self) -> None:
+        try:
+            self._f.flush()
+        except OSError as e:
+            if self.on_error is not None:
+                self.on_error(self.path.name, e)
 
     def flush(self) -> None:
         with self._lock:
-            if not self._f.closed:
-                self._f.flush()
+            self._flush_locked()
 
     def close(self) -> None:
         with self._lock:
-            if not self._f.closed:
-                self._f.close()
+            self._flush_locked()
+            self._f._pending = []
+            self._f.close()
 
 
 class LasAppender:
@@ -128,9 +223,32 @@ class LasAppender:
         self.count = 0
 
     def append(self, batch: PointBatch, step: int) -> None:
+        """Append one step's points; on an OSError (disk full) the file is restored as it was, and it raises."""
         import laspy
         if len(batch) == 0:
             return
+        size = self.path.stat().st_size
+        with open(self.path, "rb") as f:
+            n_head = laspy.LasHeader.read_from(f).offset_to_point_data
+            f.seek(0)
+            head = f.read(n_head)                        # header + VLRs: restored on failure
+        try:
+            self._append(batch, step)
+        except (OSError, laspy.errors.LaspyException) as e:
+            if isinstance(e, laspy.errors.LaspyException) and not isinstance(e.__cause__ or e.__context__, OSError):
+                raise
+            fd = os.open(self.path, os.O_WRONLY)
+            try:
+                os.ftruncate(fd, size)
+                os.pwrite(fd, head, 0)                   # in place: needs no new space
+            finally:
+                os.close(fd)
+            raise OSError(getattr(e, "errno", None) or getattr(e.__cause__ or e.__context__, "errno", None),
+                          f"appending to {self.path.name}: {e}") from e
+        self.count += len(batch)
+
+    def _append(self, batch: PointBatch, step: int) -> None:
+        import laspy
         with laspy.open(self.path, mode="a") as appender:
             rec = laspy.ScaleAwarePointRecord.zeros(len(batch), header=appender.header)
             enu = ned_to_enu(batch.points_ned)
@@ -142,7 +260,6 @@ class LasAppender:
             rec.number_of_returns = np.ones(len(batch), np.uint8)
             rec.point_source_id = np.full(len(batch), min(step, 65535), np.uint16)
             appender.append_points(rec)
-        self.count += len(batch)
 
 
 def write_ply(path: str | pathlib.Path, points_ned: np.ndarray, intensity: np.ndarray) -> None:
@@ -156,10 +273,14 @@ def write_ply(path: str | pathlib.Path, points_ned: np.ndarray, intensity: np.nd
               f"\nelement vertex {len(rec)}\nproperty float x\nproperty float y\nproperty float z\n"
               "property ushort intensity\nend_header\n")
     tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as f:
-        f.write(header.encode("ascii"))
-        f.write(rec.tobytes())
-    os.replace(tmp, path)
+    try:
+        with open(tmp, "wb") as f:
+            f.write(header.encode("ascii"))
+            f.write(rec.tobytes())
+        os.replace(tmp, path)
+    except OSError:
+        _unlink(tmp)                                  # the previous map.ply stays
+        raise
 
 
 TRAJECTORY_COLUMNS = ("time_s", "step", "north_m", "east_m", "down_m", "vn_m_s", "ve_m_s", "vd_m_s",
@@ -196,8 +317,9 @@ class TransitionLog:
         self.observations = [obs]
         self.infos = {k: [v] for k, v in info.items()}
 
-    def step(self, action: int, reward: float, next_obs: dict[str, np.ndarray], terminated: bool,
-             truncated: bool, info: dict[str, float]) -> None:
+    def step_buffer(self, action: int, reward: float, next_obs: dict[str, np.ndarray], terminated: bool,
+                    truncated: bool, info: dict[str, float]) -> None:
+        """Add one transition in memory (no write)."""
         self.actions.append(int(action))
         self.rewards.append(float(reward))
         self.terminations.append(bool(terminated))
@@ -205,17 +327,37 @@ class TransitionLog:
         self.observations.append(next_obs)
         for k, v in info.items():
             self.infos.setdefault(k, [v] * len(self.actions)).append(v)
+
+    def step(self, action: int, reward: float, next_obs: dict[str, np.ndarray], terminated: bool,
+             truncated: bool, info: dict[str, float]) -> None:
+        """Add one transition and rewrite the dataset (raises OSError when that write fails)."""
+        self.step_buffer(action, reward, next_obs, terminated, truncated, info)
         self.write()
 
     def write(self) -> None:
-        """(Re)write the dataset folder atomically; nothing is written before the first step."""
+        """(Re)write the dataset folder atomically; nothing is written before the first step.
+
+        On a failed write (disk full: an ``OSError``, or h5py's error for it) the partial copy is removed,
+        the previous dataset stays, and an ``OSError`` is raised."""
         if not self.actions:
             return
+        final, tmp, old = self.folder / "transitions", self.folder / "transitions.tmp", self.folder / "transitions.old"
+        try:
+            self._write(final, tmp, old)
+        except Exception as e:  # noqa: BLE001 - h5py reports a full disk as OSError or RuntimeError
+            shutil.rmtree(tmp, ignore_errors=True)
+            if not final.exists() and old.exists():
+                os.replace(old, final)                   # failed between the two renames: put it back
+            if isinstance(e, OSError):
+                raise
+            if isinstance(e, RuntimeError) and _disk_full(self.folder):
+                raise OSError(errno.ENOSPC, f"writing the Minari dataset: {e}") from e
+            raise
+
+    def _write(self, final: pathlib.Path, tmp: pathlib.Path, old: pathlib.Path) -> None:
         from minari.data_collector import EpisodeBuffer
         from minari.dataset.minari_storage import MinariStorage
         obs_space, act_space = self._spaces()
-        final = self.folder / "transitions"
-        tmp = self.folder / "transitions.tmp"
         shutil.rmtree(tmp, ignore_errors=True)
         tmp.mkdir(parents=True)
         storage = MinariStorage.new(tmp / "data", observation_space=obs_space, action_space=act_space,
@@ -229,12 +371,18 @@ class TransitionLog:
             infos={k: np.asarray(v) for k, v in self.infos.items()})])
         storage.update_metadata({"dataset_id": self.dataset_id, "algorithm_name": "aerolidar fly",
                                  "author": {"aerolidar"}, "minari_version": _minari_version()})
-        old = self.folder / "transitions.old"
         shutil.rmtree(old, ignore_errors=True)
         if final.exists():
             os.replace(final, old)
         os.replace(tmp, final)
         shutil.rmtree(old, ignore_errors=True)
+
+
+def _disk_full(folder: pathlib.Path, need_bytes: int = 1 << 20) -> bool:
+    try:
+        return shutil.disk_usage(folder).free < need_bytes
+    except OSError:
+        return True
 
 
 def _minari_version() -> str:
@@ -266,23 +414,30 @@ class RunSummary:
 class RunLog:
     """Writes one run folder while the flight goes (see the module docstring for the files).
 
-    ``obs_shape`` is (2, n, m); ``action_count`` the number of actions of the MDP.
+    ``obs_shape`` is (2, n, m); ``action_count`` the number of actions of the MDP. ``report(text)`` is
+    called once, at the first write that fails (default: a line on stderr). Once created, no method raises
+    for a full disk (see the module docstring); creating the folder and its first files may, before the
+    flight starts.
     """
 
     def __init__(self, folder: str | pathlib.Path, obs_shape: tuple[int, int, int], action_count: int,
-                 *, write_laz: bool = True, write_png: bool = True):
+                 *, write_laz: bool = True, write_png: bool = True, report=None):
         self.folder = pathlib.Path(folder)
         self.folder.mkdir(parents=True, exist_ok=True)
         self.write_laz, self.write_png = write_laz, write_png
-        self.tlog = TlogWriter(self.folder / "telemetry.tlog")
+        self.report = report or (lambda text: print(text, file=sys.stderr, flush=True))
+        self.summary = RunSummary()
+        self.log_errors: dict[str, int] = {}
+        self._err_lock = threading.Lock()
+        self.tlog = TlogWriter(self.folder / "telemetry.tlog", on_error=self.disk_error)
         self.las = LasAppender(self.folder / "map.las")
         self.transitions = TransitionLog(self.folder, obs_shape, action_count)
-        self.summary = RunSummary()
         self._t0 = time.monotonic()
         self._traj_lock = threading.Lock()
-        self._traj_file = open(self.folder / "trajectory.csv", "w", newline="")
-        self._traj = csv.writer(self._traj_file)
-        self._traj.writerow(TRAJECTORY_COLUMNS)
+        self._traj_file = AppendFile(self.folder / "trajectory.csv", truncate=True)
+        self._traj_file.add(_csv_row(TRAJECTORY_COLUMNS))
+        self._traj_last_t = -np.inf
+        self.trajectory_out_of_order = 0
         self._path: list[np.ndarray] = []
         self._map_points: list[np.ndarray] = []
         self._map_intensity: list[np.ndarray] = []
@@ -293,13 +448,17 @@ class RunLog:
     # -- continuous records ---------------------------------------------------------------------
     def record_pose(self, time_s: float, position_ned: np.ndarray, velocity_ned: np.ndarray,
                     rpy_rad: np.ndarray) -> None:
-        """One pose sample (any thread): a row of ``trajectory.csv``."""
+        """One pose sample (any thread): a row of ``trajectory.csv`` (dropped if not newer than the last row)."""
         p, v, a = np.asarray(position_ned), np.asarray(velocity_ned), np.asarray(rpy_rad)
         with self._traj_lock:
             if self._traj_file.closed:
                 return
-            self._traj.writerow([f"{time_s:.6f}", self.step] + [f"{x:.4f}" for x in (*p, *v)] +
-                                [f"{x:.5f}" for x in a])
+            if not time_s > self._traj_last_t:
+                self.trajectory_out_of_order += 1
+                return
+            self._traj_last_t = time_s
+            self._traj_file.add(_csv_row([f"{time_s:.6f}", self.step] + [f"{x:.4f}" for x in (*p, *v)] +
+                                         [f"{x:.5f}" for x in a]))
             if not self._path or np.linalg.norm(p - self._path[-1]) > 0.05:
                 self._path.append(p.astype(np.float64).copy())
 
@@ -314,14 +473,15 @@ class RunLog:
                     truncated: bool, info: dict[str, float], kept: PointBatch) -> None:
         """One transition and the points V_t it added to the map; everything is on disk on return."""
         self.step += 1
-        self.transitions.step(action, reward, next_obs, terminated, truncated, info)
+        self.transitions.step_buffer(action, reward, next_obs, terminated, truncated, info)
+        self._guard("transitions", self.transitions.write)
         self._add_points(kept, self.step)
         self.summary.steps = self.step
         self.summary.reward += float(reward)
         self._flush_step()
 
     def _add_points(self, kept: PointBatch, step: int) -> None:
-        self.las.append(kept, step)
+        self._guard("map.las", lambda: self.las.append(kept, step))
         if len(kept):
             self._map_points.append(np.asarray(kept.points_ned, dtype=np.float64))
             self._map_intensity.append(np.asarray(kept.intensity))
@@ -335,12 +495,38 @@ class RunLog:
 
     def _flush_step(self) -> None:
         pts, inten = self.map_points()
-        write_ply(self.folder / "map.ply", pts, inten)
-        with self._traj_lock:
-            if not self._traj_file.closed:
-                self._traj_file.flush()
+        self._guard("map.ply", lambda: write_ply(self.folder / "map.ply", pts, inten))
+        self._flush_trajectory()
         self.tlog.flush()
         self.write_summary()
+
+    def _flush_trajectory(self) -> None:
+        with self._traj_lock:
+            self._guard("trajectory.csv", self._traj_file.flush)
+
+    # -- a full disk --------------------------------------------------------------------------------
+    def disk_error(self, name: str, exc: BaseException) -> None:
+        """Count a failed write of file ``name`` (any thread); the first one is reported (``report``)."""
+        with self._err_lock:
+            first = not self.log_errors
+            self.log_errors[name] = self.log_errors.get(name, 0) + 1
+            self.summary.extra["log_errors"] = dict(self.log_errors)
+            if first:
+                why = getattr(exc, "strerror", None) or str(exc) or type(exc).__name__
+                self.summary.extra["log_error"] = (f"cannot write {name} in {self.folder}: {why}"
+                                                   f"{' (disk full)' if _disk_full(self.folder) else ''}")
+        if first:
+            self.report(f"logging: {self.summary.extra['log_error']}; the flight goes on, the files keep what was "
+                        f"written so far (later failures are counted in summary.json log_errors)")
+
+    def _guard(self, name: str, write) -> bool:
+        """Run one write; an OSError (disk full) is counted and reported instead of raised."""
+        try:
+            write()
+            return True
+        except OSError as e:
+            self.disk_error(name, e)
+            return False
 
     def write_summary(self) -> None:
         self.summary.duration_s = time.monotonic() - self._t0
@@ -348,7 +534,10 @@ class RunLog:
             path = list(self._path)
         if len(path) > 1:
             self.summary.distance_m = float(np.linalg.norm(np.diff(np.array(path), axis=0), axis=1).sum())
-        _atomic_write_text(self.folder / "summary.json", json.dumps(self.summary.to_dict(), indent=2, default=_plain))
+        if self.trajectory_out_of_order:
+            self.summary.extra["trajectory_out_of_order"] = self.trajectory_out_of_order
+        text = json.dumps(self.summary.to_dict(), indent=2, default=_plain)
+        self._guard("summary.json", lambda: _atomic_write_text(self.folder / "summary.json", text))
 
     # -- end --------------------------------------------------------------------------------------
     def close(self, status: str) -> None:
@@ -357,21 +546,53 @@ class RunLog:
             return
         self.closed = True
         self.summary.status = status
-        self.write_summary()
+        self._flush_trajectory()
         with self._traj_lock:
+            self._traj_file._pending = []
             self._traj_file.close()
         self.tlog.close()
+        self.write_summary()
         if self.write_laz:
-            try:
-                import laspy
-                las = laspy.read(self.folder / "map.las")
-                las.write(self.folder / "map.laz", laz_backend=laspy.LazBackend.Lazrs)
-            except (ImportError, laspy.errors.LaspyException):
-                pass                                             # lazrs missing: LAS only
+            self._write_laz()
         if self.write_png:
-            self._write_png()
+            self._write_file("topdown.png", self._write_png)
+        self.write_summary()                                     # again: it counts what failed above
 
-    def _write_png(self) -> None:
+    def _write_file(self, name: str, write) -> None:
+        """Write a file made at close through ``name.tmp`` + rename (``write(tmp_path)``); never leaves a partial one."""
+        final = self.folder / name
+        tmp = final.with_name(final.stem + ".tmp" + final.suffix)
+        try:
+            write(tmp)
+            if tmp.exists():
+                os.replace(tmp, final)
+        except OSError as e:
+            _unlink(tmp)
+            self.disk_error(name, e)
+        except BaseException:
+            _unlink(tmp)
+            raise
+
+    def _write_laz(self) -> None:
+        try:
+            import laspy
+            if not laspy.LazBackend.Lazrs.is_available():
+                return                                           # lazrs missing: LAS only
+        except ImportError:
+            return
+
+        def write(tmp: pathlib.Path) -> None:
+            try:
+                las = laspy.read(self.folder / "map.las")
+                las.write(tmp, laz_backend=laspy.LazBackend.Lazrs)
+            except laspy.errors.LaspyException as e:
+                cause = e.__cause__ or e.__context__
+                if isinstance(cause, OSError) or _disk_full(self.folder):
+                    raise OSError(getattr(cause, "errno", errno.ENOSPC), f"writing map.laz: {e}") from e
+                raise
+        self._write_file("map.laz", write)
+
+    def _write_png(self, out: pathlib.Path) -> None:
         try:
             import matplotlib
             matplotlib.use("Agg")
@@ -394,8 +615,16 @@ class RunLog:
         ax.set_aspect("equal", adjustable="datalim")
         ax.set_title(f"{self.summary.steps} steps, {self.summary.points} points")
         fig.tight_layout()
-        fig.savefig(self.folder / "topdown.png")
-        plt.close(fig)
+        try:
+            fig.savefig(out, format="png")
+        finally:
+            plt.close(fig)
+
+
+def _csv_row(values) -> bytes:
+    buf = io.StringIO()
+    csv.writer(buf).writerow(values)
+    return buf.getvalue().encode()
 
 
 def _plain(obj: Any) -> Any:

@@ -1,4 +1,4 @@
-"""Policy files: weights + a JSON spec, loaded without executing code; TorchScript export for the drone.
+"""Policy files: weights + a JSON spec, loaded without executing code; ONNX and TorchScript export for the drone.
 
 A trained policy is two files with one stem::
 
@@ -6,9 +6,10 @@ A trained policy is two files with one stem::
     policy.json   {"format": "aerolidar-policy", "version": 1, "network": {...}, "observation": {...},
                    "actions": [...], "perception": {...}, "mdp": {...}, "config": {...}}
 
-An exported policy for the companion computer is ``NAME.ts`` (TorchScript, ``forward(matrices (B,2,n,m),
-position (B,3)) -> (B,A)`` Q-values, loaded with ``torch.jit.load`` only) and the same JSON with
-``"torchscript": "NAME.ts"``. :func:`check_spec` refuses a file whose observation or action spec differs
+An exported policy for the companion computer is ``NAME.onnx`` (ONNX, inputs ``matrices`` (B,2,n,m) and
+``position`` (B,3), output ``q`` (B,A) Q-values; run by onnxruntime) and/or ``NAME.ts`` (TorchScript, the same
+``forward(matrices, position) -> Q``, loaded with ``torch.jit.load`` only), with the same JSON naming them:
+``"onnx": "NAME.onnx"``, ``"torchscript": "NAME.ts"``. :func:`check_spec` refuses a file whose observation or action spec differs
 from the config it is asked to run under, naming each mismatching key.
 """
 from __future__ import annotations
@@ -70,9 +71,9 @@ def save_policy(stem: str | pathlib.Path, q_net: QNetwork, cfg: Config) -> pathl
 
 
 def read_spec(path: str | pathlib.Path) -> dict:
-    """The JSON spec beside a policy file (``x.pt``, ``x.ts``, ``x.json`` or the stem ``x``)."""
+    """The JSON spec beside a policy file (``x.pt``, ``x.ts``, ``x.onnx``, ``x.json`` or the stem ``x``)."""
     p = pathlib.Path(path)
-    js = p if p.suffix == ".json" else p.with_suffix(".json") if p.suffix in (".pt", ".ts") else pathlib.Path(str(p) + ".json")
+    js = p if p.suffix == ".json" else p.with_suffix(".json") if p.suffix in (".pt", ".ts", ".onnx") else pathlib.Path(str(p) + ".json")
     if not js.is_file():
         raise PolicyFileError(f"policy spec {js} not found (a policy is NAME.pt or NAME.ts with NAME.json beside it)")
     try:
@@ -108,21 +109,86 @@ def load_q_network(path: str | pathlib.Path, cfg: Config | None = None) -> tuple
     return net, spec
 
 
-def export_torchscript(path: str | pathlib.Path, out_stem: str | pathlib.Path) -> pathlib.Path:
-    """Export a saved policy to ``out_stem.ts`` + ``out_stem.json`` (the controller's format); returns the .ts."""
+ONNX_INPUTS, ONNX_OUTPUT, ONNX_OPSET = ("matrices", "position"), "q", 18
+
+
+def _export_spec(spec: dict, **files: str) -> dict:
+    """The JSON of an exported policy: the trained spec less its private keys, plus the files written."""
+    out = {k: v for k, v in spec.items() if not k.startswith("_") and k not in ("weights", "torchscript", "onnx")}
+    out.update(files)
+    out["output"] = "Q-values (B, A); the action is their argmax"
+    return out
+
+
+def _write_torchscript(net: QNetwork, ts: pathlib.Path) -> None:
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DeprecationWarning)    # TorchScript is what a torch companion loads
+        torch.jit.script(net).save(str(ts))
+
+
+def _write_onnx(net: QNetwork, onnx_path: pathlib.Path) -> None:
+    """The Q-network as one self-contained ONNX file (opset 18, batch axis dynamic) via ``torch.onnx.export``.
+
+    Uses the torch.export-based exporter (needs the ``onnx`` and ``onnxscript`` packages of the ``train``
+    extra); the weights are stored inside the file, not as external data.
+    """
+    import logging
+    try:
+        import onnx  # noqa: F401
+        import onnxscript  # noqa: F401
+    except ImportError as e:
+        raise PolicyFileError(f"exporting to ONNX needs the onnx and onnxscript packages "
+                              f"(pip install \"aerolidar[train]\"): {e}") from None
+    s = net.spec
+    args = (torch.zeros(1, 2, s.n_rows, s.m_cols), torch.zeros(1, 3))
+    batch = torch.export.Dim("batch")
+    quiet = [logging.getLogger(n) for n in ("torch.onnx", "torch.onnx._internal.exporter._registration")]
+    levels = [lg.level for lg in quiet]
+    for lg in quiet:
+        lg.setLevel(logging.ERROR)                            # "torchvision is not installed" and the like
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            torch.onnx.export(net, args, str(onnx_path), dynamo=True, input_names=list(ONNX_INPUTS),
+                              output_names=[ONNX_OUTPUT], opset_version=ONNX_OPSET, external_data=False,
+                              dynamic_shapes={"matrices": {0: batch}, "position": {0: batch}}, verbose=False)
+    finally:
+        for lg, lv in zip(quiet, levels):
+            lg.setLevel(lv)
+
+
+def export_policy(path: str | pathlib.Path, out_stem: str | pathlib.Path, onnx: bool = True,
+                  torchscript: bool = True) -> dict[str, pathlib.Path]:
+    """Export a saved policy for the companion: ``out_stem.onnx`` (ONNX Runtime), ``out_stem.ts`` (TorchScript)
+    and the shared ``out_stem.json`` spec naming them (``"onnx"``, ``"torchscript"``).
+
+    Returns ``{"onnx": ..., "torchscript": ..., "json": ...}`` for the files written. A file of a format
+    not asked for is removed, so the folder never holds an export that the JSON does not describe.
+    """
     net, spec = load_q_network(path)
     out_stem = pathlib.Path(out_stem).with_suffix("")
     out_stem.parent.mkdir(parents=True, exist_ok=True)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", DeprecationWarning)    # TorchScript is what the controller loads
-        scripted = torch.jit.script(net)
-        ts = out_stem.with_suffix(".ts")
-        scripted.save(str(ts))
-    spec = {k: v for k, v in spec.items() if not k.startswith("_") and k != "weights"}
-    spec["torchscript"] = ts.name
-    spec["output"] = "Q-values (B, A); the action is their argmax"
-    out_stem.with_suffix(".json").write_text(json.dumps(spec, indent=2))
-    return ts
+    written: dict[str, pathlib.Path] = {}
+    files: dict = {}
+    for kind, wanted, suffix, write in (("onnx", onnx, ".onnx", _write_onnx),
+                                        ("torchscript", torchscript, ".ts", _write_torchscript)):
+        target = out_stem.with_suffix(suffix)
+        if not wanted:
+            target.unlink(missing_ok=True)
+            continue
+        write(net, target)
+        written[kind], files[kind] = target, target.name
+    if "onnx" in files:
+        files.update(onnx_inputs=list(ONNX_INPUTS), onnx_output=ONNX_OUTPUT, onnx_opset=ONNX_OPSET)
+    js = out_stem.with_suffix(".json")
+    js.write_text(json.dumps(_export_spec(spec, **files), indent=2))
+    written["json"] = js
+    return written
+
+
+def export_torchscript(path: str | pathlib.Path, out_stem: str | pathlib.Path) -> pathlib.Path:
+    """Export a saved policy to ``out_stem.ts`` + ``out_stem.json`` only; returns the .ts (see :func:`export_policy`)."""
+    return export_policy(path, out_stem, onnx=False)["torchscript"]
 
 
 class DQNPolicy:

@@ -4,7 +4,8 @@
 
 The simulator runs as a subprocess (its own process, as on a real drone the autopilot is its own
 computer); ``aerolidar fly`` runs in this process against it over UDP on 127.0.0.1. The bundled policy is
-``policy/pretrained/default.ts`` when it exists, else the built-in ``greedy`` lookahead. The simulator
+``policy/pretrained/default.json`` (its ONNX model with onnxruntime, else ``default.ts`` with torch) when it
+exists, else the built-in ``greedy`` lookahead. The simulator
 is always stopped (SIGINT, then SIGKILL after a grace period) before the command returns, even on
 Ctrl-C or an error, and the run folder and a short summary are printed.
 """
@@ -24,13 +25,14 @@ import time
 from mission.cli_common import CommandError, command_parser, new_run_folder, run_cli
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
-BUNDLED_POLICY = ROOT / "policy" / "pretrained" / "default.ts"
+BUNDLED_POLICY = ROOT / "policy" / "pretrained" / "default.json"
 API_PORT, LIDAR_PORT = 14540, 2368
 
 
 def bundled_policy() -> str:
-    """Path of the bundled TorchScript policy, or ``"greedy"`` until one ships."""
-    return str(BUNDLED_POLICY) if BUNDLED_POLICY.is_file() and BUNDLED_POLICY.with_suffix(".json").is_file() else "greedy"
+    """Path of the bundled policy's spec (``load_policy`` picks ONNX or TorchScript), or ``"greedy"`` until one ships."""
+    models = [BUNDLED_POLICY.with_suffix(sfx) for sfx in (".onnx", ".ts")]
+    return str(BUNDLED_POLICY) if BUNDLED_POLICY.is_file() and any(m.is_file() for m in models) else "greedy"
 
 
 def build_parser(prog: str) -> argparse.ArgumentParser:

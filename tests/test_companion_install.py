@@ -1,9 +1,12 @@
-"""The companion install: a fresh venv with ``pip install ".[companion]"`` flies the simulator (instance 93).
+"""The companion install: a fresh venv with ``pip install ".[companion]"`` flies the simulator (instance 17).
 
-The venv gets this checkout (not editable) and its companion extra only. The test checks that the
-simulator and training stacks are absent, that ``aerolidar doctor`` passes and ``aerolidar fly --steps 3`` flies a mission from it against an
-``aerolidar sim`` run from the development environment, and that the first autopilot HEARTBEAT reaches
-the controller within 3 s of its start (the time is the ``.tlog`` stamp of that HEARTBEAT).
+The venv gets this checkout (not editable) and its companion extra only (which brings onnxruntime; the
+core builds its small C kernels at install). The test checks that the simulator and training stacks
+(torch included) are absent, that the bundled policy shipped in the install (``policy/pretrained/
+default.json`` → its ONNX model) loads with onnxruntime without importing torch, that ``aerolidar
+doctor`` passes with it and ``aerolidar fly --steps 3`` flies it against an ``aerolidar sim`` run from the
+development environment, its first autopilot HEARTBEAT in the ``.tlog``. (How soon that HEARTBEAT comes,
+target ≤ 3 s, is measured by ``bench/companion_install.py``, never by a timed test.)
 """
 from __future__ import annotations
 
@@ -20,7 +23,7 @@ from pymavlink import mavutil
 from simproc import simulator
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
-INSTANCE = 93
+INSTANCE = 17
 ABSENT = ("pybullet", "open3d", "tensorboard", "torch", "sim_never_installed")
 FAST = ["mdp.altitude_m=10", "mdp.min_altitude_m=4", "autopilot.land_speed_m_s=1.5"]
 
@@ -43,6 +46,14 @@ def _in_venv(venv: pathlib.Path, *args: str, timeout: float = 120, cwd=None) -> 
                           cwd=cwd, env={**env, "PYTHONUNBUFFERED": "1"})
 
 
+def _bundled_policy(venv: pathlib.Path) -> pathlib.Path:
+    """The bundled policy's spec as the install shipped it (package data), not this checkout's copy."""
+    found = sorted(venv.glob("lib/python3*/site-packages/policy/pretrained/default.json"))
+    assert found, "the install has no policy/pretrained/default.json"
+    assert found[0].with_suffix(".onnx").is_file(), "the install has no policy/pretrained/default.onnx"
+    return found[0]
+
+
 def test_companion_venv_has_no_simulator_or_training_stack(venv, tmp_path):
     probe = _in_venv(venv, "python", "-c", "import importlib.util, json; "
                      f"print(json.dumps([m for m in {ABSENT!r} if importlib.util.find_spec(m)]))", cwd=tmp_path)
@@ -52,24 +63,34 @@ def test_companion_venv_has_no_simulator_or_training_stack(venv, tmp_path):
     where = _in_venv(venv, "python", "-c", "import mission.controller, mission.doctor; print(mission.controller.__file__)",
                      cwd=tmp_path)
     assert where.returncode == 0 and str(venv) in where.stdout, where.stdout + where.stderr
+    # the bundled network runs on onnxruntime there, and torch is never imported on that path
+    load = _in_venv(venv, "python", "-c", "import sys, numpy as np; from mission.config import load_config; "
+                    "from mission.policies import load_policy; "
+                    f"pol = load_policy({str(_bundled_policy(venv))!r}, load_config({str(ROOT / 'configs' / 'default.yaml')!r})); "
+                    "a = pol.act({'matrices': np.zeros((2, 32, 16), np.float32), 'position': np.zeros(3, np.float32)}); "
+                    "print(pol.runtime, a in range(7), 'torch' in sys.modules)", cwd=tmp_path)
+    assert load.returncode == 0, load.stderr
+    assert load.stdout.split() == ["onnxruntime", "True", "False"], load.stdout
 
 
 def test_companion_venv_flies_a_short_mission(venv, tmp_path):
     connect, lidar = f"udpin:127.0.0.1:{14540 + INSTANCE}", f"udp:127.0.0.1:{2368 + INSTANCE}"
     # the packaged install has no configs/ folder of its own: give it this checkout's file (see docs/companion.md)
     common = ["--config", str(ROOT / "configs" / "default.yaml")]
+    policy = str(_bundled_policy(venv))
     with simulator(INSTANCE, "--set", FAST[0], "--set", FAST[1], "--set", FAST[2]):
         doc = _in_venv(venv, "aerolidar", "doctor", "--connect", connect, "--lidar", lidar, "--logs", str(tmp_path),
-                       *common, cwd=tmp_path)
+                       "--policy", policy, *common, cwd=tmp_path)
         assert doc.returncode == 0, doc.stdout + doc.stderr
         out = tmp_path / "run"
         sets = [a for s in FAST for a in ("--set", s)]
         started = time.time()
-        fly = _in_venv(venv, "aerolidar", "fly", "--connect", connect, "--lidar", lidar, "--policy", "greedy",
+        fly = _in_venv(venv, "aerolidar", "fly", "--connect", connect, "--lidar", lidar, "--policy", policy,
                        "--steps", "3", "--out", str(out), *common, *sets, timeout=240, cwd=tmp_path)
     assert fly.returncode == 0, fly.stdout[-3000:] + fly.stderr[-3000:]
     summary = json.loads((out / "summary.json").read_text())
     assert summary["steps"] == 3, summary
+    assert summary["policy"] == "default" and summary["policy_runtime"] == "onnxruntime", summary
     log = mavutil.mavlink_connection(str(out / "telemetry.tlog"))
     first = None
     while (msg := log.recv_match(type="HEARTBEAT")) is not None:
@@ -77,6 +98,4 @@ def test_companion_venv_flies_a_short_mission(venv, tmp_path):
             first = msg._timestamp
             break
     assert first is not None, "no autopilot HEARTBEAT in the tlog"
-    startup_s = first - started
-    print(f"companion fly: startup to first heartbeat {startup_s:.2f} s")
-    assert startup_s <= 3.0, f"first heartbeat {startup_s:.2f} s after start (target ≤ 3 s)"
+    assert first >= started, "the tlog's first HEARTBEAT is stamped before the controller started"

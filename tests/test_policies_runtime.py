@@ -1,7 +1,10 @@
-"""Runtime policies: random walk, greedy lookahead, and loading exported TorchScript networks."""
+"""Runtime policies: random walk, greedy lookahead, and loading exported ONNX and TorchScript networks."""
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
+import textwrap
 
 import numpy as np
 import pytest
@@ -174,3 +177,147 @@ def test_greedy_does_not_go_back_where_it_has_been():
         path.append(pos.copy())
     pol.reset()
     assert pol.visited == []
+
+
+# -- ONNX (the companion's default runtime) ------------------------------------------------------------
+
+def _onnx_model(n_actions: int, seed: int = 0) -> tuple[bytes, np.ndarray, np.ndarray]:
+    """A real ONNX graph ``q = position @ W + b + mean(matrices)`` (built with the onnx package, no torch)."""
+    onnx = pytest.importorskip("onnx")
+    from onnx import TensorProto, helper, numpy_helper
+    rng = np.random.default_rng(seed)
+    w = rng.normal(size=(3, n_actions)).astype(np.float32)
+    b = rng.normal(size=n_actions).astype(np.float32)
+    graph = helper.make_graph(
+        [helper.make_node("MatMul", ["position", "W"], ["pw"]), helper.make_node("Add", ["pw", "b"], ["lin"]),
+         helper.make_node("ReduceMean", ["matrices", "axes"], ["mean4"], keepdims=1),
+         helper.make_node("Reshape", ["mean4", "shape"], ["mean"]), helper.make_node("Add", ["lin", "mean"], ["q"])],
+        "tiny", [helper.make_tensor_value_info("matrices", TensorProto.FLOAT, ["B", 2, 32, 16]),
+                 helper.make_tensor_value_info("position", TensorProto.FLOAT, ["B", 3])],
+        [helper.make_tensor_value_info("q", TensorProto.FLOAT, ["B", n_actions])],
+        [numpy_helper.from_array(w, "W"), numpy_helper.from_array(b, "b"),
+         numpy_helper.from_array(np.array([1, 2, 3], np.int64), "axes"),
+         numpy_helper.from_array(np.array([-1, 1], np.int64), "shape")])
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 18)])
+    model.ir_version = 10
+    onnx.checker.check_model(model)
+    return model.SerializeToString(), w, b
+
+
+def _write_onnx(tmp_path, cfg, n_actions=7, spec=None, name="net"):
+    data, w, b = _onnx_model(n_actions)
+    (tmp_path / f"{name}.onnx").write_bytes(data)
+    (tmp_path / f"{name}.json").write_text(json.dumps(spec or _spec(cfg, onnx=f"{name}.onnx")))
+    return tmp_path / f"{name}.onnx", w, b
+
+
+def test_onnx_policy_acts_on_argmax_q(tmp_path):
+    pytest.importorskip("onnxruntime")
+    cfg = Config()
+    path, w, b = _write_onnx(tmp_path, cfg)
+    pol = load_policy(str(path), cfg)
+    assert isinstance(pol, Policy) and pol.runtime == "onnxruntime" and pol.name == "net"
+    rng = np.random.default_rng(1)
+    for _ in range(20):
+        obs = {"matrices": rng.random((2, 32, 16)).astype(np.float32), "position": rng.normal(size=3).astype(np.float32)}
+        q = obs["position"].astype(np.float64) @ w + b + obs["matrices"].mean()
+        np.testing.assert_allclose(pol.q_values(obs), q, atol=1e-5)
+        assert pol.act(obs) == int(np.argmax(q))
+        assert pol.preference(obs) == [int(a) for a in np.argsort(-q, kind="stable")]
+
+
+def test_a_stem_or_json_prefers_onnx_and_falls_back_to_torchscript(tmp_path):
+    pytest.importorskip("onnxruntime")
+    cfg = Config()
+    _write(tmp_path, cfg, _tiny_net(7), _spec(cfg))
+    assert load_policy(str(tmp_path / "net"), cfg).runtime == "torchscript"           # only net.ts there
+    _write_onnx(tmp_path, cfg, spec=_spec(cfg, onnx="net.onnx"))
+    for given in ("net", "net.json"):
+        assert load_policy(str(tmp_path / given), cfg).runtime == "onnxruntime"
+    assert load_policy(str(tmp_path / "net.ts"), cfg).runtime == "torchscript"        # an explicit file wins
+    # without onnxruntime the same stem loads the TorchScript model; with neither runtime, the error names the extras
+    script = textwrap.dedent(f"""
+        import sys
+        sys.modules["onnxruntime"] = None                       # as if it were not installed
+        from mission.config import Config
+        from mission.policies import PolicyLoadError, load_policy
+        print(load_policy({str(tmp_path / "net")!r}, Config()).runtime)
+        sys.modules["torch"] = None
+        try:
+            load_policy({str(tmp_path / "net.json")!r}, Config())
+        except PolicyLoadError as e:
+            print(e)
+    """)
+    out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    first, second = out.stdout.strip().splitlines()
+    assert first == "torchscript"
+    assert "net.onnx needs onnxruntime" in second and 'aerolidar[companion]' in second
+    assert "net.ts needs torch" in second and 'aerolidar[companion-torch]' in second
+
+
+def test_the_onnx_path_never_imports_torch(tmp_path):
+    pytest.importorskip("onnxruntime")
+    cfg = Config()
+    _write(tmp_path, cfg, _tiny_net(7), _spec(cfg))
+    _write_onnx(tmp_path, cfg, spec=_spec(cfg, onnx="net.onnx"))
+    script = textwrap.dedent(f"""
+        import sys
+        import numpy as np
+        from mission.config import Config
+        from mission.policies import load_policy
+        pol = load_policy({str(tmp_path / "net")!r}, Config())
+        pol.act({{"matrices": np.zeros((2, 32, 16), np.float32), "position": np.ones(3, np.float32)}})
+        print(pol.runtime, "torch" in sys.modules, "onnxruntime" in sys.modules)
+    """)
+    out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split() == ["onnxruntime", "False", "True"]
+
+
+def test_bad_onnx_files_are_refused_with_a_clear_message(tmp_path):
+    pytest.importorskip("onnxruntime")
+    cfg = Config()
+    with pytest.raises(PolicyLoadError, match="absent.onnx not found"):
+        load_policy(str(tmp_path / "absent.onnx"), cfg)
+    path, _, _ = _write_onnx(tmp_path, cfg)
+    good = path.read_bytes()
+    path.write_bytes(good[: len(good) // 2])                 # truncated copy
+    with pytest.raises(PolicyLoadError, match="net.onnx is not a readable ONNX model"):
+        load_policy(str(path), cfg)
+    path.write_bytes(b"\x08\x07garbage" * 40)
+    with pytest.raises(PolicyLoadError, match="not a readable ONNX model"):
+        load_policy(str(path), cfg)
+    path.write_bytes(good)
+    other = load_config(None, ["perception.n_rows=16"])
+    with pytest.raises(PolicyLoadError, match=r"observation matrices are \[2, 32, 16\] in the policy but \[2, 16, 16\]"):
+        load_policy(str(path), other)
+    with pytest.raises(PolicyLoadError, match="mdp.c_step_m is 5.0 in the policy but 2.0"):
+        load_policy(str(tmp_path / "net"), load_config(None, ["mdp.c_step_m=2"]))
+    (tmp_path / "net.json").unlink()
+    with pytest.raises(PolicyLoadError, match="net.json not found"):
+        load_policy(str(path), cfg)
+    _write_onnx(tmp_path, cfg, n_actions=5)                  # spec says 7 actions, the model returns 5
+    with pytest.raises(PolicyLoadError, match=r"shape \(5,\).*needs \(7,\)"):
+        load_policy(str(path), cfg)
+    (tmp_path / "net.onnx").unlink()
+    with pytest.raises(PolicyLoadError, match=r"no exported model beside net.json \(expected net.onnx or net.ts"):
+        load_policy(str(tmp_path / "net.json"), cfg)
+
+
+def test_bundled_onnx_policy_chooses_the_bundled_torchscript_actions():
+    """policy/pretrained/default.onnx (the demo's and fly's default) is default.ts's network, exported to ONNX."""
+    pytest.importorskip("onnxruntime")
+    import pathlib
+    stem = pathlib.Path(__file__).resolve().parent.parent / "policy" / "pretrained" / "default"
+    assert stem.with_suffix(".onnx").stat().st_size <= 2 * 1024 * 1024
+    cfg = load_config(None)
+    onnx_pol, ts_pol = load_policy(str(stem), cfg), load_policy(str(stem.with_suffix(".ts")), cfg)
+    assert (onnx_pol.runtime, ts_pol.runtime) == ("onnxruntime", "torchscript")
+    rng = np.random.default_rng(0)
+    for _ in range(200):
+        obs = {"matrices": (rng.random((2, 32, 16)) * rng.uniform(0, 1)).astype(np.float32),
+               "position": rng.normal(0, 30, 3).astype(np.float32)}
+        q_onnx, q_ts = onnx_pol.q_values(obs), ts_pol.q_values(obs)
+        np.testing.assert_allclose(q_onnx, q_ts, rtol=1e-5, atol=1e-5)
+        assert onnx_pol.act(obs) == ts_pol.act(obs)

@@ -1,4 +1,4 @@
-"""Policy files: weights-only load, refusal of a mismatched spec, TorchScript export acting the same."""
+"""Policy files: weights-only load, refusal of a mismatched spec, ONNX and TorchScript exports acting the same."""
 import json
 
 import numpy as np
@@ -8,7 +8,7 @@ import torch
 from mission.config import Config
 from mission.policy_api import Policy
 from policy.networks import QNetwork, spec_from_config
-from policy.policy_file import DQNPolicy, PolicyFileError, export_torchscript, load_q_network, save_policy
+from policy.policy_file import DQNPolicy, PolicyFileError, export_policy, export_torchscript, load_q_network, save_policy
 
 
 def _net(cfg, seed=0):
@@ -115,14 +115,56 @@ def test_export_cli_from_policy_and_from_a_running_trainings_checkpoint(tmp_path
     net = _net(cfg, seed=5)
     save_policy(tmp_path / "p", net, cfg)
     assert main([str(tmp_path / "p.pt"), "--out", str(tmp_path / "a")]) == 0
+    assert sorted(f.name for f in tmp_path.glob("a.*")) == ["a.json", "a.onnx", "a.ts"]     # both formats, one spec
     run = tmp_path / "run"
     run.mkdir()
     cfg.dump(run / "config.yaml")
     save_checkpoint(run / "checkpoint.pt", {"q_net": net.state_dict(), "counters": {"step": 7}})
-    assert main([str(run), "--out", str(tmp_path / "b")]) == 0
+    assert main([str(run), "--out", str(tmp_path / "b"), "--format", "torchscript"]) == 0
+    assert sorted(f.name for f in tmp_path.glob("b.*")) == ["b.json", "b.ts"]
+    assert "onnx" not in json.loads((tmp_path / "b.json").read_text())
     a, b = DQNPolicy.load(tmp_path / "a.ts", cfg), DQNPolicy.load(tmp_path / "b.ts", cfg)
     for o in _observations(cfg, 8, seed=2):
         assert np.array_equal(a.q_values(o), b.q_values(o))
     planar = tmp_path / "planar.yaml"
     planar.write_text("mdp: {planar: true}\n")
     assert main([str(tmp_path / "p.pt"), "--config", str(planar), "--out", str(tmp_path / "c")]) == 2
+
+
+@pytest.mark.parametrize("dueling", [False, True])
+def test_onnx_and_torchscript_exports_choose_the_originals_actions(tmp_path, dueling):
+    """``export_policy`` writes NAME.onnx + NAME.ts + one NAME.json; onnxruntime and torch.jit agree with the net."""
+    ort = pytest.importorskip("onnxruntime")
+    cfg = Config()
+    cfg.train.dueling = dueling
+    net = _net(cfg, seed=6).eval()
+    save_policy(tmp_path / "p", net, cfg)
+    files = export_policy(tmp_path / "p.pt", tmp_path / "out" / "e")
+    assert {k: v.name for k, v in files.items()} == {"onnx": "e.onnx", "torchscript": "e.ts", "json": "e.json"}
+    spec = json.loads(files["json"].read_text())
+    assert spec["onnx"] == "e.onnx" and spec["torchscript"] == "e.ts" and spec["onnx_inputs"] == ["matrices", "position"]
+    assert "weights" not in spec and spec["actions"] == json.loads((tmp_path / "p.json").read_text())["actions"]
+    assert files["onnx"].stat().st_size <= 2 * 1024 * 1024
+    sess = ort.InferenceSession(str(files["onnx"]), providers=["CPUExecutionProvider"])   # plain onnxruntime
+    ts = torch.jit.load(str(files["torchscript"]))
+    obs = _observations(cfg, 64, seed=7)
+    mats = np.stack([o["matrices"] for o in obs])
+    pos = np.stack([o["position"] for o in obs])
+    with torch.no_grad():
+        q_ref = net(torch.from_numpy(mats), torch.from_numpy(pos)).numpy()
+        q_ts = ts(torch.from_numpy(mats), torch.from_numpy(pos)).numpy()
+    q_onnx = sess.run(["q"], {"matrices": mats, "position": pos})[0]          # the batch axis is dynamic
+    assert q_onnx.shape == q_ref.shape == (64, 7)
+    np.testing.assert_allclose(q_onnx, q_ref, atol=1e-5, rtol=0)
+    np.testing.assert_allclose(q_ts, q_ref, atol=1e-5, rtol=0)
+    gap = np.sort(q_ref, axis=1)[:, -1] - np.sort(q_ref, axis=1)[:, -2]
+    assert gap.min() > 1e-5                     # no near-ties: the argmax comparison below means something
+    np.testing.assert_array_equal(q_onnx.argmax(1), q_ref.argmax(1))
+    np.testing.assert_array_equal(q_ts.argmax(1), q_ref.argmax(1))
+    # one observation at a time, through the controller's loader (what `aerolidar fly` runs)
+    from mission.policies import load_policy
+    via_onnx, via_ts = load_policy(str(files["onnx"]), cfg), load_policy(str(files["torchscript"]), cfg)
+    assert (via_onnx.runtime, via_ts.runtime) == ("onnxruntime", "torchscript")
+    for i, o in enumerate(obs[:16]):
+        assert via_onnx.act(o) == via_ts.act(o) == int(q_ref[i].argmax())
+        np.testing.assert_allclose(via_onnx.q_values(o), q_ref[i], atol=1e-5, rtol=0)
