@@ -11,6 +11,16 @@ point by point with the interpolated pose (:mod:`mission.registration`), goes th
 position; the policy picks an action, the :class:`~mission.safety.SafetyLayer` may replace it, and the
 target ``position + C_step·a`` is streamed until reached.
 
+Latency path (last packet of the scan → the setpoint that answers it): the LIDAR driver registers and
+inserts the scan's packets into the map while the scan comes in (see :mod:`mission.lidar_driver`; only
+the rotation the step uses, in scan order, so the map and the kept set are exactly those of inserting
+the whole scan at once; a rotation lost half-way is taken out again), so at the scan's end only the
+last packets' decode, registration and insert, the reward, the observation, the policy and the safety
+layer remain. Each latency sample and its split (``StepTiming``, the ``step t`` log line, the
+transition's ``latency_ms``) belong to the scan of that step: rx (last packet's kernel arrival → the
+rotation handed over; of it, ``tail`` is the insert of the last packets), wake, register and insert
+(done here only when the driver could not), reward, observe, decide.
+
 Failsafes: heartbeat lost (no message from the autopilot for ``fly.heartbeat_lost_s``, or no HEARTBEAT
 for three times that) → stop commanding, exit 3 (the autopilot's own offboard-loss failsafe acts);
 LIDAR silent → hold, land, exit 5; crash or unexpected disarm → record the collision, stop, exit 4;
@@ -54,6 +64,45 @@ class Terminate(BaseException):
 @dataclass
 class StepTiming:
     latencies_ms: list[float] = field(default_factory=list)   # last scan packet → setpoint sent
+    phases_ms: list[dict[str, float]] = field(default_factory=list)   # the split of each latency sample
+
+
+class ScanFeed:
+    """Algorithm 1 for a scan handed over piece by piece (the LIDAR driver's ``consume`` / ``discard``).
+
+    :meth:`begin` marks the map O_{t−1}; :meth:`consume` inserts the next returns of the scan in scan
+    order (so the map and the kept set end up exactly those of ``map.insert(whole scan)``);
+    :meth:`discard` takes a rotation that will not be used out again by rebuilding the map from its
+    first ``len(O_{t−1})`` points (they are δ-separated, so re-inserting them keeps them all, in order).
+    ``inserts``: (monotonic start, seconds) of each insert since :meth:`begin`.
+    """
+
+    def __init__(self, map_: PointMap):
+        self.map = map_
+        self.rebuilds = 0
+        self.inserts: list[tuple[float, float]] = []
+        self._before = len(map_)
+
+    def begin(self) -> None:
+        self._before, self.inserts = len(self.map), []
+
+    def consume(self, points_ned: np.ndarray) -> np.ndarray:
+        """(K, 3) NED returns → (K,) kept mask (the LIDAR thread calls it while the caller waits)."""
+        t0 = time.monotonic()
+        kept = self.map.insert(points_ned)
+        self.inserts.append((t0, time.monotonic() - t0))
+        return kept
+
+    def discard(self) -> None:
+        old = self.map
+        restored = PointMap(old.delta_m, old.cell_m)
+        restored.reserve(len(old))
+        again = restored.insert(old.points[: self._before].copy())
+        if not again.all():                          # O_{t-1} is δ-separated: re-inserting it keeps every point
+            raise RuntimeError("restoring the map dropped points (not a δ-separated map?)")
+        self.map = restored
+        self.inserts = []
+        self.rebuilds += 1
 
 
 class MissionController:
@@ -65,28 +114,36 @@ class MissionController:
         self.fly = cfg.fly
         self.safety = SafetyLayer(cfg.safety, cfg.mdp)
         self.mount = mount_transform(cfg.lidar)
-        self.map = PointMap(cfg.perception.delta_ob_m)
+        self.feed = ScanFeed(PointMap(cfg.perception.delta_ob_m))
         self.streamer = SetpointStreamer(link, cfg.fly.setpoint_rate_hz)
         self.timing = StepTiming()
         self.names = action_names(cfg.mdp.planar)
         self._t0 = time.monotonic()
         self._log_file = open(runlog.folder / "fly.log", "a")
         self._print = log or (lambda s: print(s, file=sys.stderr, flush=True))
+        runlog.report = self.log                   # a full disk is reported once, on the console and in fly.log
         self.origin = np.zeros(3)
         self.yaw = 0.0
         self.flying = False
-        self.phase_ms: dict[str, float] = {}
         if cfg.fly.deskew:           # register each packet as it arrives (only the last few remain at the end)
             lidar.set_registration(lambda xyz, t: register(xyz, t, self.mount, self.link.poses, deskew=True),
                                    lambda: self.link.poses.latest_time_s)
+
+    @property
+    def map(self) -> PointMap:
+        """O_t (the feed may replace the object when it restores the map)."""
+        return self.feed.map
 
     # ------------------------------------------------------------------ helpers
     def log(self, text: str) -> None:
         line = f"[fly {time.monotonic() - self._t0:7.2f}s] {text}"
         self._print(line)
         if not self._log_file.closed:
-            self._log_file.write(line + "\n")
-            self._log_file.flush()
+            try:
+                self._log_file.write(line + "\n")
+                self._log_file.flush()
+            except OSError as e:                   # a full disk: the flight goes on, RunLog counts it
+                self.runlog.disk_error("fly.log", e)
 
     def _watch(self) -> None:
         """Raise the failsafe that applies now (called on every tick of every wait)."""
@@ -216,7 +273,7 @@ class MissionController:
 
     # ------------------------------------------------------------------ the MDP
     def warm_up(self) -> None:
-        """Run perception, policy and safety once on a synthetic scan (numba compiles here, not in flight)."""
+        """Run perception, policy and safety once on a synthetic scan (first-call costs are paid here, not in flight)."""
         cfg, p = self.cfg, self.cfg.perception
         m = PointMap(p.delta_ob_m)
         rng = np.random.default_rng(0)
@@ -230,24 +287,42 @@ class MissionController:
         step_reward(pts[:10], np.zeros(3), False, cfg.reward)
         self.policy.reset(None)
 
-    def _scan(self, after_boot_s: float) -> tuple[Rotation, PointBatch]:
+    def _scan(self, after_boot_s: float) -> tuple[Rotation, PointBatch, np.ndarray | None, dict[str, float]]:
+        """The step's scan: (rotation, registered points, kept mask if the driver already inserted it into
+        the map else None, the split of its latency so far in ms)."""
         f = self.fly
+        self.feed.begin()
+        rebuilds = self.feed.rebuilds
+        consume = (self.feed.consume, self.feed.discard) if f.deskew else (None, None)
         try:
-            rot = self.lidar.next_rotation(after_boot_s, f.scan_timeout_s + f.lidar_silence_s, f.lidar_silence_s)
+            rot = self.lidar.next_rotation(after_boot_s, f.scan_timeout_s + f.lidar_silence_s, f.lidar_silence_s,
+                                           *consume)
         except LidarError as e:
             raise MissionAbort(str(e), "lidar silent" if e.silent else "no lidar scan", EXIT_LIDAR, land=True) from None
-        t0 = time.perf_counter()
-        self.phase_ms["rx"] = (rot.ready_s - rot.arrival_s) * 1e3          # decode + register the last packets
-        self.phase_ms["wake"] = (time.monotonic() - rot.ready_s) * 1e3
+        t0 = time.monotonic()
+        if self.feed.rebuilds != rebuilds:
+            self.log(f"a LIDAR rotation was lost after its points entered the map: map restored "
+                     f"({self.feed.rebuilds - rebuilds}×)")
+        ph = {"rx": (rot.ready_s - rot.arrival_s) * 1e3,
+              "tail": sum(d for s0, d in self.feed.inserts if s0 >= rot.arrival_s) * 1e3,
+              "wake": (t0 - rot.ready_s) * 1e3}
         if rot.points_ned is not None and f.deskew:
             pts = rot.points_ned
         else:
             pts = register(rot.xyz_sensor, rot.time_s, self.mount, self.link.poses, deskew=f.deskew)
-        self.phase_ms["register"] = (time.perf_counter() - t0) * 1e3
         elev = np.degrees(self.lidar.pattern.elevations_rad[rot.points.channel.astype(np.intp)])
         batch = PointBatch(pts, rot.time_s, rot.points.intensity, elev)
-        self.phase_ms["scan"] = (time.monotonic() - rot.arrival_s) * 1e3
-        return rot, batch
+        ph["register"] = (time.monotonic() - t0) * 1e3
+        return rot, batch, rot.kept, ph
+
+    def _insert(self, batch: PointBatch, kept: np.ndarray | None, ph: dict[str, float]) -> np.ndarray:
+        """V_t: the kept mask of the step's scan (inserting it here unless the driver already did)."""
+        ph["insert"] = 0.0
+        if kept is None:
+            t0 = time.perf_counter()
+            kept = self.map.insert(batch.points_ned) if len(batch) else np.zeros(0, bool)
+            ph["insert"] = (time.perf_counter() - t0) * 1e3
+        return kept
 
     def _observe(self) -> dict[str, np.ndarray]:
         p = self.cfg.perception
@@ -280,11 +355,14 @@ class MissionController:
         scan → Algorithm 1 → observation → policy → safety → setpoint, nothing else)."""
         cfg = self.cfg
         self.policy.reset(None)
-        rot, batch = self._scan(self._now_boot())
-        kept = self.map.insert(batch.points_ned)
+        rot, batch, kept, ph = self._scan(self._now_boot())
+        kept = self._insert(batch, kept, ph)
+        t0 = time.perf_counter()
         obs = self._observe()
+        ph["observe"] = (time.perf_counter() - t0) * 1e3
         first = (obs, {"time_s": float(rot.time_s[-1]), "policy_action": -1, "overridden": False,
-                       "collided": False, "points_kept": int(kept.sum()), "latency_ms": 0.0}, batch.select(kept))
+                       "collided": False, "points_kept": int(kept.sum()), "latency_ms": float("nan")},
+                 batch.select(kept))
         n_first = len(batch)
         target = self.origin.copy()
         pending = None
@@ -292,16 +370,19 @@ class MissionController:
             for t in range(1, steps + 1):
                 t0 = time.perf_counter()
                 decision, target = self._decide(obs, batch, target, t)
-                self.phase_ms["decide"] = (time.perf_counter() - t0) * 1e3
+                ph["decide"] = (time.perf_counter() - t0) * 1e3
                 sent = self.streamer.set_target(target, self.yaw)
-                latency_ms = (sent - rot.arrival_s) * 1e3
-                phases = " ".join(f"{k} {v:.0f}" for k, v in self.phase_ms.items())
+                latency_ms = (sent - rot.arrival_s) * 1e3       # the scan of the step before → this setpoint
                 self.timing.latencies_ms.append(latency_ms)
+                self.timing.phases_ms.append(ph)
                 if first is not None:            # the first scan's record, off the latency path
+                    first[1]["latency_ms"] = float(latency_ms)
                     self.runlog.reset(*first)
-                    self.log(f"step 0: first scan {n_first} returns, {first[1]['points_kept']} points in the map")
+                    self.log(f"step 0: first scan {n_first} returns, {first[1]['points_kept']} points in the map, "
+                             f"latency {latency_ms:5.1f} ms ({_split(ph)})")
                     first = None
-                if pending is not None:
+                if pending is not None:          # the step before, now that its scan's setpoint is out
+                    pending[6]["latency_ms"], pending[6]["phases"] = float(latency_ms), _split(ph)
                     self._record(*pending)
                     pending = None
                 if decision.overridden:
@@ -312,28 +393,28 @@ class MissionController:
                     self._fly_to(target)
                     if self.fly.settle_s > 0:
                         self._pause(self.fly.settle_s)
-                    rot, batch = self._scan(self._now_boot())
+                    rot, batch, kept, ph = self._scan(self._now_boot())
                 except MissionAbort as e:
                     if e.status != "crashed":
                         raise
                     collided, crash = True, e
-                    batch = PointBatch.empty()
-                t0 = time.perf_counter()
-                kept = self.map.insert(batch.points_ned) if len(batch) else np.zeros(0, bool)
+                    batch, kept, ph = PointBatch.empty(), None, {}
+                kept = self._insert(batch, kept, ph)
                 new = batch.select(kept)
+                t0 = time.perf_counter()
                 reward = step_reward(new.points_ned, self.origin, collided, cfg.reward)
                 t1 = time.perf_counter()
                 obs = self._observe()
-                self.phase_ms["insert"], self.phase_ms["observe"] = (t1 - t0) * 1e3, (time.perf_counter() - t1) * 1e3
+                ph["reward"], ph["observe"] = (t1 - t0) * 1e3, (time.perf_counter() - t1) * 1e3
                 truncated = not collided and t == steps
                 info = {"time_s": float(self._now_boot()), "policy_action": int(decision.policy_action),
                         "overridden": bool(decision.overridden), "collided": collided,
-                        "points_kept": int(len(new)), "latency_ms": float(latency_ms)}
-                info["phases"] = phases
+                        "points_kept": int(len(new)), "latency_ms": float("nan")}
                 pending = (t, decision, reward, obs, collided, truncated, info, new)
                 if collided:
                     self.runlog.summary.collisions += 1
-                if collided or truncated:
+                if collided or truncated:        # no setpoint answers this scan
+                    pending[6]["phases"] = _split(ph)
                     self._record(*pending)
                     pending = None
                 if collided:
@@ -342,13 +423,16 @@ class MissionController:
             if first is not None:            # aborted before the first setpoint
                 self.runlog.reset(*first)
             if pending is not None:          # an abort mid-step keeps the step before it
+                pending[6]["phases"] = _split(ph) if ph is not None else ""
                 self._record(*pending)
 
     def _record(self, t, decision, reward, obs, collided, truncated, info, new) -> None:
         phases = info.pop("phases", "")
         self.runlog.record_step(decision.action, reward, obs, collided, truncated, info, new)
+        lat = info["latency_ms"]
         self.log(f"step {t}: {self.names[decision.action]:>4} reward {reward:8.4f}  +{len(new):5d} points "
-                 f"(map {len(self.map)})  latency {info['latency_ms']:5.1f} ms ({phases})")
+                 f"(map {len(self.map)})  latency " + (f"{lat:5.1f} ms" if np.isfinite(lat) else "  n/a") +
+                 f" ({phases})")
 
     # ------------------------------------------------------------------ all of it
     def run(self, steps: int) -> int:
@@ -403,6 +487,7 @@ class MissionController:
             self.runlog.summary.extra.update({
                 "autopilot": self.link.dialect.name if self.link.dialect else None,
                 "policy": getattr(self.policy, "name", "?"), "exit_code": code,
+                "policy_runtime": getattr(self.policy, "runtime", "built-in"),
                 "lidar_packets": self.lidar.packets, "lidar_bad_packets": self.lidar.bad_packets,
                 "mavlink_bad_bytes": self.link.bad_bytes,
                 "mavlink_refused_unsigned": getattr(self.link, "refused", 0),
@@ -410,7 +495,10 @@ class MissionController:
             self.runlog.close(status)
             self.log(f"run folder {self.runlog.folder}: {status}, {self.runlog.summary.steps} steps, "
                      f"{self.runlog.summary.points} points, reward {self.runlog.summary.reward:.3f}")
-            self._log_file.close()
+            try:
+                self._log_file.close()
+            except OSError:
+                pass
             if in_main:
                 signal.signal(signal.SIGTERM, old_term)
 
@@ -420,6 +508,11 @@ class MissionController:
             self.log("holding position")
         except LinkError:
             pass
+
+
+def _split(phases_ms: dict[str, float]) -> str:
+    """``rx 1.2 tail 0.4 ...``: a latency split for the log."""
+    return " ".join(f"{k} {v:.1f}" for k, v in phases_ms.items())
 
 
 def _is_main_thread() -> bool:

@@ -6,18 +6,51 @@ datagram to :class:`mission.velodyne.RotationAssembler`. A datagram that is not 
 ``bad_packets`` and dropped; it never stops the driver. Completed rotations wait in a short queue
 for :meth:`LidarDriver.next_rotation`, which returns the first one that began after a given time.
 
-Registration while the scan comes in: with :meth:`LidarDriver.set_registration` the receiver thread
-registers each packet's returns (sensor frame → local NED with the pose at each return's time) as soon
-as the pose buffer covers the packet's last return, while a :meth:`~LidarDriver.next_rotation` call
-waits; when the rotation completes only the packets not yet covered remain (registered then, with the
-buffer as it is, i.e. extrapolated past its newest sample exactly as registering the whole scan then
-would). The result is :attr:`Rotation.points_ned`.
+**When a rotation is complete.** The assembler cuts rotations where the azimuth wraps past the cut, which
+it can only see in the first slot *after* the cut, i.e. in the next rotation's first packet (one packet
+period later on a real sensor; a whole send batch later from a simulator that sends in batches). The
+driver declares a rotation complete as soon as its last firing is decoded instead: when the firing
+sequence that would follow the packet's last one, at the packet's own spin rate, lies at or past the cut
+(``next azimuth ≥ cut − ¼ firing step``; the quarter step absorbs the 0.01° quantisation of block
+azimuths). On a sensor whose firings are on a grid that starts at the cut (the simulator's, and a
+phase-locked sensor with a cut at its lock angle) this is exact. A real sensor's firings are not on
+such a grid: a firing may land in the last quarter step before the cut; it then arrives after the
+rotation was declared complete, belongs to no rotation and is counted in ``late_returns``. A rotation
+that never meets the test (a lost last packet, a changing spin rate) is still completed by the wrap, as
+before. Completion is always judged on arrival of the packet, whose arrival time (``arrival_s``) is the
+kernel's receive timestamp (``SO_TIMESTAMPNS``, on Linux), not the moment this thread got to read it.
+
+**Decoding only what is asked for.** While no :meth:`next_rotation` call waits (the vehicle is flying
+between scans), a datagram is only checked cheaply (length, first block flag, product byte) and kept
+undecoded (the last four rotations' worth); a call decodes from the first packet that holds the cut
+(block azimuths read from the bytes) and can hold returns fired at or after its ``after_boot_s``, kept
+or yet to come, and then every packet as it arrives: the rotation in progress when the call begins
+cannot be the one it returns and is never decoded. Decoding a
+VLP-16's 750 packets/s (3000 at a simulator's 4× speed-up) all the time costs a Python receiver about
+half a core, which a loaded machine does not give it: packets then queue in the socket for hundreds of
+milliseconds and the scan's last packet waits behind them.
+
+**Work while the scan comes in.** A :meth:`next_rotation` call with a ``consume`` function makes the
+receiver thread do the step's work as packets arrive: with :meth:`set_registration` it registers each
+packet's returns (sensor frame → local NED with the pose at each return's time) as soon as the pose
+buffer covers the packet's last return, and hands the registered returns of the rotation the call will
+return, in scan order, to ``consume(points_ned (K, 3)) -> kept (K,) bool`` (Algorithm 1 into the
+map: ``PointMap.insert``). When the rotation completes only the packets not yet covered remain: they
+are registered then, with the buffer as it is (i.e. extrapolated past its newest sample exactly as
+registering the whole scan then would) and consumed. Only a rotation that :meth:`next_rotation` will
+return is consumed: one whose first return was fired at or after ``after_boot_s`` and that starts at
+the cut. If a consumed rotation is then lost (a packet missing, the call timing out), ``discard()`` is
+called (the map goes back to what it was); the rotation a call returns carries ``kept``, the mask
+``consume`` gave for all its returns, which is exactly what consuming the whole scan at once gives.
 """
 from __future__ import annotations
 
 import collections
+import math
 import select
 import socket
+import struct
+import sys
 import threading
 import time
 from dataclasses import dataclass
@@ -26,7 +59,7 @@ from typing import Callable
 import numpy as np
 
 from mission.lidar_models import BeamPattern
-from mission.velodyne import PacketError, PacketPoints, RotationAssembler, points_in_sensor_frame, unwrap_hour
+from mission.velodyne import FORMATS, PACKET_SIZE, PacketError, parse_packet, PacketPoints, RotationAssembler, points_in_sensor_frame, unwrap_hour
 
 
 class LidarError(RuntimeError):
@@ -40,14 +73,15 @@ class LidarError(RuntimeError):
 @dataclass
 class Rotation:
     """One full scan: ``points`` (valid returns only), their ``xyz_sensor`` (N, 3) and boot ``time_s`` (N,),
-    and ``arrival_s`` (monotonic) of its last packet. ``points_ned`` (N, 3): the returns registered in
+    and ``arrival_s`` (monotonic; the kernel's receive time) of its last packet. ``points_ned`` (N, 3): the returns registered in
     local NED (see :meth:`LidarDriver.set_registration`), None without a registration function."""
     points: PacketPoints
     xyz_sensor: np.ndarray
     time_s: np.ndarray
     arrival_s: float
     points_ned: np.ndarray | None = None
-    ready_s: float = float("nan")          # monotonic time it was queued (after decoding and registering)
+    ready_s: float = float("nan")          # monotonic time it was handed over (after its last packet's work)
+    kept: np.ndarray | None = None         # (N,) bool: what the call's ``consume`` kept (None: not consumed)
 
 
 def parse_udp_address(address: str) -> tuple[str, int]:
@@ -66,6 +100,26 @@ def parse_udp_address(address: str) -> tuple[str, int]:
     return host or "0.0.0.0", p
 
 
+class _Request:
+    """One :meth:`LidarDriver.next_rotation` call in progress (all fields under the driver's lock)."""
+
+    def __init__(self, after_s: float, consume, discard):
+        self.after_s, self.consume, self.discard = after_s, consume, discard
+        self.result: Rotation | None = None
+        self.reset()
+
+    def reset(self) -> None:
+        self.parts: list[PacketPoints] | None = None   # the assembler's parts list being worked on
+        self.qualifies: bool | None = None             # is it the rotation the call returns? (None: unknown yet)
+        self.done = 0                                  # parts of it consumed (a prefix)
+        self.kept: list[np.ndarray] = []               # per consumed part: kept mask of its valid returns
+        self.used = False                              # consume() was called for it
+
+
+_TWO_PI = 2.0 * math.pi
+_SO_TIMESTAMPNS = 35 if sys.platform.startswith("linux") else None      # SO_TIMESTAMPNS = SCM_TIMESTAMPNS
+
+
 class LidarDriver:
     """Receives one sensor's packets. ``reference_s()`` returns the current boot time (for the hour)."""
 
@@ -79,171 +133,413 @@ class LidarDriver:
         except OSError as e:
             self.sock.close()
             raise LidarError(f"cannot listen for LIDAR packets on {host}:{port}: {e}") from None
+        self._kernel_stamps = False
+        if _SO_TIMESTAMPNS is not None:
+            try:
+                self.sock.setsockopt(socket.SOL_SOCKET, _SO_TIMESTAMPNS, 1)
+                self._kernel_stamps = True
+            except OSError:
+                pass
         self.sock.settimeout(0.05)
         self.assembler = RotationAssembler(pattern)
         self.packets = 0
         self.bad_packets = 0
+        self.late_returns = 0              # returns before the cut that came after their rotation was complete
+        self.early_rotations = 0           # rotations completed on their last firing (not on the next packet)
         self.last_error = ""
         self.last_packet_s = -float("inf")
-        self._queue: collections.deque[Rotation] = collections.deque(maxlen=queue_len)
+        self._queue: collections.deque[tuple[PacketPoints, float, float]] = collections.deque(maxlen=queue_len)
+        fmt = FORMATS.get(0x22 if pattern.channels == 16 else 0x28)
+        per_rotation = pattern.sequences_per_rotation // (fmt.sequences_per_packet if fmt else 24) + 1
+        self._raw: collections.deque[tuple[bytes, float]] = collections.deque(maxlen=4 * per_rotation)
+        self._seek_cut = False             # a call waits, and no packet holding the cut has come yet
+        self._prev_a11: float | None = None
+        self._last_a11: int | None = None  # block 11 azimuth of the last decoded packet (0.01°)
+        self._raw_since = 0                # packets kept undecoded since then
         self._register: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = None
         self._covered_s: Callable[[], float] = lambda: float("-inf")
-        self._waiting = False
-        self._covered_last_s = float("-inf")
-        self._after_s = float("inf")                 # next_rotation's after_boot_s while it waits
-        self._unprepared = 0
-        self._prep_parts: list[PacketPoints] | None = None   # the parts list _prepare walked, and how far
-        self._prep_done = 0
+        self._request: _Request | None = None
+        self._early: tuple[list, float] | None = None      # (parts list, first slot time) delivered early
+        self._clock_gap_s = time.time() - time.monotonic()
         self._cond = threading.Condition()
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._loop, name="lidar-rx", daemon=True)
         self._thread.start()
 
+    # ------------------------------------------------------------------ receiver thread
+    def _recv(self) -> tuple[bytes, float]:
+        """One datagram and its arrival (monotonic s): the kernel's receive stamp where there is one."""
+        if not self._kernel_stamps:
+            data = self.sock.recv(2048)
+            return data, time.monotonic()
+        data, anc, _, _ = self.sock.recvmsg(2048, 64)
+        now = time.monotonic()
+        for level, kind, raw in anc:
+            if level == socket.SOL_SOCKET and kind == _SO_TIMESTAMPNS and len(raw) >= 16:
+                sec, ns = struct.unpack_from("qq", raw)
+                if self.packets % 512 == 0:               # wall ↔ monotonic, refreshed now and then
+                    self._clock_gap_s = time.time() - time.monotonic()
+                return data, min(now, sec + 1e-9 * ns - self._clock_gap_s)
+        return data, now
+
     def _loop(self) -> None:
         while not self._stop.is_set():
             try:
-                data = self.sock.recv(2048)
+                data, arrival = self._recv()
             except socket.timeout:
                 continue
             except OSError:
                 if self._stop.is_set():
                     return
                 continue
-            now = time.monotonic()
-            try:
-                done = self.assembler.push(data)
-            except (PacketError, ValueError, IndexError) as e:
-                self.bad_packets += 1
-                self.last_error = str(e)
-                continue
-            self.packets += 1
-            self.last_packet_s = now
-            for rot in done:
-                self._deliver(rot, now)
-            self._unprepared += 1
-            if self._waiting and (self._unprepared >= 4 or not select.select([self.sock], [], [], 0.0)[0]):
-                self._unprepared = 0                 # with the socket drained or every 8 packets: receiving first
-                self._prepare()
+            with self._cond:
+                if self._request is None or self._request.result is not None:   # nobody waits: keep the bytes
+                    if _looks_like_packet(data):
+                        self._raw_since += 1
+                        self._raw.append((data, arrival))
+                        self.packets += 1
+                        self.last_packet_s = arrival
+                    else:
+                        self._bad(data)
+                    continue
+                if self._seek_cut:                       # the rotation in progress cannot be the call's
+                    if not _looks_like_packet(data):
+                        self._bad(data)
+                        continue
+                    self.packets += 1
+                    self.last_packet_s = arrival
+                    if not self._holds_cut(data, self._request.after_s):
+                        continue
+                    self._seek_cut = False
+                    self.assembler.flush()
+                    self._ingest(data, arrival, counted=True)
+                else:
+                    self._ingest(data, arrival)
+                req = self._request
+                if req is not None and req.result is None and not _pending(self.sock):
+                    self._prepare(self.assembler.in_progress)   # with the socket drained: receiving first
 
-    def set_registration(self, register: Callable[[np.ndarray, np.ndarray], np.ndarray] | None,
-                         covered_until_s: Callable[[], float]) -> None:
-        """Register returns in the receiver thread: ``register(xyz_sensor (N, 3), boot_time_s (N,)) -> (N, 3)``
-        local NED; ``covered_until_s()`` is the boot time up to which the poses are known (a packet whose
-        last return is later waits for the rotation's end). ``register=None`` turns it off."""
-        self._register, self._covered_s = register, covered_until_s
+    def _bad(self, data, error: Exception | None = None) -> None:
+        if error is None:
+            try:
+                parse_packet(data)
+                error = PacketError("not a data packet")
+            except PacketError as e:
+                error = e
+        self.bad_packets += 1
+        self.last_error = str(error)
+
+    def _ingest(self, data: bytes, arrival: float, counted: bool = False) -> None:
+        """Decode one packet into the assembler and hand over what it completes (under the lock);
+        ``counted``: already counted in ``packets`` when it was kept undecoded."""
+        before = self.assembler.in_progress
+        self._last_a11, self._raw_since = None, 0
+        try:
+            done = self.assembler.push(data)
+        except (PacketError, ValueError, IndexError) as e:
+            self._bad(data, e)
+            if counted:
+                self.packets -= 1
+            return
+        if not counted:
+            self.packets += 1
+            self.last_packet_s = arrival
+        self._last_a11 = data[1102] | data[1103] << 8
+        for k, rot in enumerate(done):
+            if self._early is not None and self._early[0] is before and len(rot) and \
+                    rot.time_s[0] == self._early[1]:          # delivered already, on its last firing
+                late = rot.select(slice(self._early_len, None))
+                self.late_returns += int(late.valid.sum())
+                self._early = None
+                continue
+            self._finish(before if k == 0 else None, rot, arrival)
+        req = self._request
+        if req is not None and req.parts is not None and req.parts is not self.assembler.in_progress \
+                and req.result is None:                      # the rotation it worked on was lost
+            self._drop(req)
+        parts = self.assembler.in_progress
+        if parts and (self._early is None or self._early[0] is not parts) and self._ends_here(parts):
+            rot = PacketPoints.concat([p for p in parts if len(p)])
+            self.early_rotations += 1
+            self._finish(parts, rot, arrival)
+            self._early, self._early_len = (parts, float(rot.time_s[0])), len(rot)
+
+    def _holds_cut(self, data: bytes, after_boot_s: float) -> bool:
+        """Undecoded: does this packet (fired from ``after_boot_s`` on, two packet periods of margin) hold
+        the cut, i.e. its azimuth passes it between the packet before and its last block or inside it?"""
+        fmt = FORMATS.get(data[1205])
+        margin = 2.0 * (fmt.sequences_per_packet if fmt else 24) * self.pattern.firing_period_s
+        ts = int.from_bytes(data[1200:1204], "little") * 1e-6
+        cut = self.assembler.cut * (18000.0 / math.pi)
+        a0 = ((data[2] | data[3] << 8) - cut) % 36000.0
+        a11 = ((data[1102] | data[1103] << 8) - cut) % 36000.0
+        prev, self._prev_a11 = self._prev_a11, a11
+        if ((ts - float(after_boot_s) % 3600.0 + 1800.0) % 3600.0) - 1800.0 < -margin:
+            return False
+        if a11 < a0:
+            return True                                  # the cut lies inside the packet
+        if prev is not None:
+            return a0 < prev                             # ... or between the packet before and this one
+        b1 = ((data[102] | data[103] << 8) - cut) % 36000.0
+        return a0 <= (b1 - a0) % 36000.0 + 1e-9          # no packet before: the assembler's fresh-start rule
+
+    def _replay(self, after_boot_s: float) -> None:
+        """Decode the packets kept while nobody waited, from the first that holds the cut and can hold
+        returns fired at or after ``after_boot_s`` on (older ones are dropped undecoded); without one,
+        the receiver goes on skipping packets until that one arrives."""
+        raw, self._raw = list(self._raw), collections.deque(maxlen=self._raw.maxlen)
+        cut = self.assembler.cut * (18000.0 / math.pi)       # the packet before the first kept one, if known
+        known = self._last_a11 is not None and self._raw_since <= len(raw)
+        self._prev_a11 = (self._last_a11 - cut) % 36000.0 if known else None
+        self._raw_since = 0
+        first = None
+        for i, (data, _) in enumerate(raw):
+            if self._holds_cut(data, after_boot_s):
+                first = i
+                break
+        if first is None:
+            self._seek_cut = True
+            return
+        self._seek_cut = False
+        self.assembler.flush()                           # what is skipped is a gap: start afresh
+        for i in range(first, len(raw)):
+            self._ingest(raw[i][0], raw[i][1], counted=True)
+            if self._request is not None and self._request.result is not None:
+                self._raw.extend(raw[i + 1:])            # found: the rest stays undecoded, for a later call
+                break
+
+    def _u(self, azimuth_rad: float) -> float:
+        """An azimuth measured from the cut, in [0, 2π)."""
+        return (float(azimuth_rad) - self.assembler.cut) % _TWO_PI
+
+    def _step_rad(self, part: PacketPoints) -> float:
+        """The azimuth between two firing sequences, at the spin rate of ``part`` (one packet or less)."""
+        n = len(part)
+        if n >= 2:
+            dt = float(part.time_s[n - 1]) - float(part.time_s[0])
+            if dt > 0.0:
+                turn = (float(part.azimuth_rad[n - 1]) - float(part.azimuth_rad[0])) % _TWO_PI
+                return turn / dt * self.pattern.firing_period_s
+        return float(self.pattern.azimuth_step_rad)
+
+    def _starts_at_cut(self, parts: list[PacketPoints]) -> bool:
+        """The rotation began at the cut (the assembler's rule: its first slot within one block of it)."""
+        first = next((p for p in parts if len(p)), None)
+        if first is None:
+            return False
+        fmt = FORMATS.get(first.product_id)
+        per_block = fmt.sequences_per_block if fmt else 1
+        return self._u(first.azimuth_rad[0]) <= per_block * self._step_rad(first) * 1.01 + 1e-9
+
+    def _ends_here(self, parts: list[PacketPoints]) -> bool:
+        """The rotation's last firing is in: the next sequence would fire at or past the cut."""
+        last = parts[-1]
+        fmt = FORMATS.get(last.product_id)
+        if fmt is None or len(last) < fmt.channels:
+            return False
+        u_seq = self._u(last.azimuth_rad[len(last) - fmt.channels])    # the last sequence's first slot
+        if u_seq <= math.pi:
+            return False
+        step = self._step_rad(last)
+        return u_seq + step >= _TWO_PI - 0.25 * step and self._starts_at_cut(parts)
 
     def _boot_times(self, time_s: np.ndarray) -> np.ndarray:
         ref = self.reference_s()
         t = time_s if ref is None else unwrap_hour(np.mod(time_s, 3600.0), ref)
         return np.asarray(t, dtype=np.float64)
 
-    def _prepare(self) -> None:
-        """Register, in one batch, the parts in progress not yet registered that the poses now cover."""
-        register = self._register
-        if register is None:
-            return
-        parts = self.assembler.in_progress
-        if not parts:
-            return
-        if parts is not self._prep_parts:            # a new rotation began (the assembler's list is new)
-            self._prep_parts, self._prep_done = parts, 0
-        covered = self._covered_s()
-        if not covered > self._covered_last_s and self._prep_done == len(parts):
-            return
-        self._covered_last_s = covered
-        ref = self.reference_s()
-        first = parts[0].time_s[0] if ref is None else unwrap_hour(parts[0].time_s[0] % 3600.0, ref)
-        if first < self._after_s:                    # a rotation next_rotation will skip: not worth it
-            return
-        todo: list[PacketPoints] = []
-        for part in parts[self._prep_done:]:
-            if part.ned_m is not None or not len(part):
-                self._prep_done += 1
-                continue
-            last = part.time_s[-1] if ref is None else unwrap_hour(part.time_s[-1] % 3600.0, ref)
-            if last > covered:                       # firing order: a part's last return is its latest
-                break
-            todo.append(part)
-            self._prep_done += 1
-        if not todo:
-            return
-        batch = PacketPoints.concat(todo)
-        t = self._boot_times(batch.time_s)
-        xyz = points_in_sensor_frame(batch, self.pattern)
-        ok = np.isfinite(batch.range_m)
-        ned = np.full((len(batch), 3), np.nan)
-        try:
-            ned[ok] = register(xyz[ok], t[ok])
-        except Exception:                            # e.g. no pose yet: left to the rotation's end
-            return
-        start = 0
-        for part in todo:
-            end = start + len(part)
-            part.xyz_sensor_m, part.ned_m = xyz[start:end], ned[start:end]
-            start = end
+    def _judge(self, req: _Request, parts: list[PacketPoints]) -> None:
+        """Decide whether ``parts`` is the rotation ``req`` will return (once its first return is in)."""
+        if req.parts is not parts:
+            if req.used:                                 # cannot happen (a lost rotation is dropped first)
+                self._drop(req)
+            req.reset()
+            req.parts = parts
+        if req.qualifies is None:
+            for p in parts:
+                v = p.valid
+                if v.any():
+                    first = float(self._boot_times(p.time_s[np.argmax(v):np.argmax(v) + 1])[0])
+                    req.qualifies = first >= req.after_s and parts is not (self._early or (None,))[0] \
+                        and self._starts_at_cut(parts)
+                    break
 
-    def _deliver(self, rot: PacketPoints, arrival_s: float) -> None:
-        rot = rot.select(rot.valid)
-        t = self._boot_times(rot.time_s)
-        if rot.xyz_sensor_m is None:
-            xyz = points_in_sensor_frame(rot, self.pattern)
-        else:
-            xyz = rot.xyz_sensor_m
-            miss = np.isnan(xyz[:, 0])
-            if miss.any():
-                xyz[miss] = points_in_sensor_frame(rot.select(miss), self.pattern)
-        ned = None
-        if self._register is not None and self._waiting and len(t) and t.min() >= self._after_s:
-            ned = np.full((len(rot), 3), np.nan) if rot.ned_m is None else rot.ned_m
-            miss = np.isnan(ned[:, 0])
+    def _prepare(self, parts: list[PacketPoints], final: bool = False) -> None:
+        """Register the parts of ``parts`` the poses now cover (all of them when ``final``) and consume
+        the registered prefix, for the request in progress."""
+        req = self._request
+        if req is None or not parts:
+            return
+        self._judge(req, parts)
+        if not req.qualifies or self._register is None:
+            return
+        covered = float("inf") if final else self._covered_s()
+        todo: list[PacketPoints] = []
+        for part in parts[req.done:]:
+            if part.ned_m is not None:
+                continue
+            if len(part) and not final:
+                last = float(self._boot_times(part.time_s[-1:])[0])
+                if last > covered:                       # firing order: a part's last return is its latest
+                    break
+            todo.append(part)
+        todo = [p for p in todo if len(p)]
+        if todo:
+            batch = PacketPoints.concat(todo)
+            t = self._boot_times(batch.time_s)
+            xyz = points_in_sensor_frame(batch, self.pattern)
+            ok = np.isfinite(batch.range_m)
+            ned = np.full((len(batch), 3), np.nan)
             try:
-                if miss.any():
-                    ned[miss] = self._register(xyz[miss], t[miss])
-            except Exception:                        # the controller registers it (and reports why not)
-                ned = None
-        with self._cond:
-            self._queue.append(Rotation(rot, xyz, t, arrival_s, ned, time.monotonic()))
+                ned[ok] = self._register(xyz[ok], t[ok])
+            except Exception:                            # e.g. no pose yet: left to the rotation's end
+                if final:
+                    raise
+                return
+            start = 0
+            for part in todo:
+                end = start + len(part)
+                part.xyz_sensor_m, part.ned_m = xyz[start:end], ned[start:end]
+                start = end
+        if req.consume is None:
+            return
+        use = []
+        for part in parts[req.done:]:
+            if len(part) and part.ned_m is None:
+                break
+            use.append(part)
+        if not use:
+            return
+        masks = [p.valid for p in use]
+        pts = [p.ned_m[m] for p, m in zip(use, masks) if len(p)]
+        pts = np.concatenate(pts) if pts else np.zeros((0, 3))
+        if len(pts):
+            req.used = True
+            kept = np.asarray(req.consume(pts), dtype=bool)
+        else:
+            kept = np.zeros(0, bool)
+        start = 0
+        for m in masks:
+            n = int(m.sum())
+            req.kept.append(kept[start:start + n])
+            start += n
+        req.done += len(use)
+
+    def _drop(self, req: _Request) -> None:
+        """The rotation ``req`` consumed will not be returned: undo it."""
+        if req.used and req.discard is not None:
+            req.discard()
+        req.reset()
+
+    def _finish(self, parts: list[PacketPoints] | None, rot: PacketPoints, arrival_s: float) -> None:
+        """``rot`` is complete (``parts``: its live parts list, None if unknown): finish the request's
+        work on it and hand it over (to the call waiting for it, else to the queue)."""
+        req = self._request
+        deliver, ned_ok, kept = False, False, None
+        if req is not None and req.result is None:
+            if parts is not None:
+                self._judge(req, parts)
+            if parts is not None and req.parts is parts and req.qualifies:
+                deliver = True
+                if self._register is not None:
+                    try:
+                        self._prepare(parts, final=True)
+                        ned_ok = True
+                    except Exception:                    # the controller registers it (and reports why not)
+                        self._drop(req)
+                    if ned_ok:
+                        rot = PacketPoints.concat([p for p in parts if len(p)])
+                        if req.consume is not None:
+                            kept = np.concatenate(req.kept) if req.kept else np.zeros(0, bool)
+            elif (parts is None or self._early is None or parts is not self._early[0]) and rot.valid.any():
+                first = float(self._boot_times(rot.time_s[np.argmax(rot.valid):][:1])[0])
+                if first >= req.after_s:                 # the assembler's rotation, not judged as ours: as it is
+                    if req.used:
+                        self._drop(req)
+                    deliver = True
+        if deliver:
+            req.result = self._rotation(rot, arrival_s, time.monotonic(), ned_ok, kept)
             self._cond.notify_all()
+        else:                                            # made a Rotation only if a call takes it
+            self._queue.append((rot, arrival_s, time.monotonic()))
+
+    def _rotation(self, rot: PacketPoints, arrival_s: float, ready_s: float, ned_ok: bool = False,
+                  kept: np.ndarray | None = None) -> Rotation:
+        pts = rot.select(rot.valid)
+        xyz = pts.xyz_sensor_m
+        if xyz is None or np.isnan(xyz[:, 0]).any():
+            xyz = points_in_sensor_frame(pts, self.pattern)
+        return Rotation(pts, xyz, self._boot_times(pts.time_s), arrival_s, pts.ned_m if ned_ok else None,
+                        ready_s, kept)
+
+    # ------------------------------------------------------------------ the controller's side
+    def set_registration(self, register: Callable[[np.ndarray, np.ndarray], np.ndarray] | None,
+                         covered_until_s: Callable[[], float]) -> None:
+        """Register returns in the receiver thread: ``register(xyz_sensor (N, 3), boot_time_s (N,)) -> (N, 3)``
+        local NED; ``covered_until_s()`` is the boot time up to which the poses are known (a packet whose
+        last return is later waits for the rotation's end). ``register=None`` turns it off."""
+        with self._cond:
+            self._register, self._covered_s = register, covered_until_s
 
     def silence_s(self) -> float:
         """Seconds since the last valid packet (inf before the first)."""
         return time.monotonic() - self.last_packet_s
 
-    def next_rotation(self, after_boot_s: float, timeout_s: float, silence_s: float) -> Rotation:
+    def next_rotation(self, after_boot_s: float, timeout_s: float, silence_s: float,
+                      consume: Callable[[np.ndarray], np.ndarray] | None = None,
+                      discard: Callable[[], None] | None = None) -> Rotation:
         """The first complete rotation whose first return was fired at or after ``after_boot_s``.
+
+        With ``consume`` (and :meth:`set_registration`), the rotation's registered returns are handed to
+        ``consume`` in scan order as they arrive, and the result's ``kept`` is the concatenated masks it
+        returned; ``discard()`` is called if returns were consumed for a rotation this call does not
+        return (see the module doc). A rotation that was already complete when the call began is
+        returned as it is (``kept`` None).
 
         Raises :class:`LidarError` after ``timeout_s``, or sooner (``silent=True``) when no valid packet
         came for ``silence_s``.
         """
         start = time.monotonic()
         deadline = start + timeout_s
-        self._covered_last_s, self._after_s = float("-inf"), float(after_boot_s)
-        self._waiting = True
-        try:
-            return self._next_rotation(after_boot_s, timeout_s, silence_s, start, deadline)
-        finally:
-            self._waiting, self._after_s = False, float("inf")
-
-    def _next_rotation(self, after_boot_s: float, timeout_s: float, silence_s: float, start: float,
-                       deadline: float) -> Rotation:
         with self._cond:
-            while True:
-                while self._queue:
-                    rot = self._queue.popleft()
-                    if len(rot.time_s) and rot.time_s.min() >= after_boot_s:
-                        return rot
-                now = time.monotonic()
-                quiet = now - max(self.last_packet_s, start)
-                if quiet >= silence_s:
-                    raise LidarError(f"LIDAR silent: no valid packet on {self.address} for {quiet:.1f} s "
-                                     f"({self.bad_packets} unusable datagrams" +
-                                     (f", last: {self.last_error}" if self.last_error else "") + ")", silent=True)
-                if now >= deadline:
-                    raise LidarError(f"no complete LIDAR rotation after t = {after_boot_s:.2f} s within "
-                                     f"{timeout_s:g} s ({self.packets} packets, {self.bad_packets} unusable)")
-                self._cond.wait(min(0.05, deadline - now))
+            while self._queue:
+                rot, arrival_s, ready_s = self._queue.popleft()
+                v = rot.valid
+                if v.any() and self._boot_times(rot.time_s[np.argmax(v):][:1])[0] >= after_boot_s:
+                    return self._rotation(rot, arrival_s, ready_s)
+            req = self._request = _Request(float(after_boot_s), consume, discard)
+            try:
+                self._replay(after_boot_s)
+                if req.result is None and self.assembler.in_progress and not _pending(self.sock):
+                    self._prepare(self.assembler.in_progress)
+                while req.result is None:
+                    now = time.monotonic()
+                    quiet = now - max(self.last_packet_s, start)
+                    if quiet >= silence_s:
+                        raise LidarError(f"LIDAR silent: no valid packet on {self.address} for {quiet:.1f} s "
+                                         f"({self.bad_packets} unusable datagrams" +
+                                         (f", last: {self.last_error}" if self.last_error else "") + ")", silent=True)
+                    if now >= deadline:
+                        raise LidarError(f"no complete LIDAR rotation after t = {after_boot_s:.2f} s within "
+                                         f"{timeout_s:g} s ({self.packets} packets, {self.bad_packets} unusable)")
+                    self._cond.wait(min(0.05, deadline - now))
+                return req.result
+            finally:
+                self._request, self._seek_cut = None, False
+                if req.result is None:
+                    self._drop(req)
 
     def close(self) -> None:
         self._stop.set()
         self._thread.join(timeout=1.0)
         self.sock.close()
+
+
+def _looks_like_packet(data: bytes) -> bool:
+    """The cheap test of a datagram kept undecoded (decoding it later checks everything)."""
+    return len(data) == PACKET_SIZE and data[0] == 0xFF and data[1] == 0xEE and data[1205] in FORMATS
+
+
+def _pending(sock: socket.socket) -> bool:
+    """A datagram is waiting on ``sock``."""
+    return bool(select.select([sock], [], [], 0.0)[0])

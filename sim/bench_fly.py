@@ -8,10 +8,19 @@ For each episode (scene seed), the same action sequence is flown twice:
    fly the same moves).
 
 It prints, per episode, the total reward and the map's point count of both and their relative
-difference (the target is ≤ 10 %), and the scan-to-setpoint latency (last packet of a scan → the
-setpoint that answers it) p50 / p99 over all MAVLink steps (target p99 ≤ 20 ms with a VLP-16).
+difference (the target is ≤ 10 %).
 
-    python -m sim.bench_fly --episodes 2 --steps 8 [--json]
+Latency: the scan-to-setpoint latency (kernel arrival of the last packet of a scan → the setpoint that
+answers it is sent) is measured on every MAVLink step, and a p99 of a few samples is only their
+maximum, so after the fidelity episodes one more flight of ``--latency-steps`` steps (default 100:
+the paper's T) flies the controller as it is deployed (safety layer on, ``--latency-policy``, default
+greedy, which does not collide, so the flight lasts; a collision ends it early, its samples still
+count) to collect enough. It prints p50 / p99 / max over all samples (target p99 ≤ 20 ms
+with a VLP-16) and the median and p99 of each phase of the split (see :mod:`mission.controller`),
+with the ``uptime`` load averages around the run. ``--quick`` is a small run for tests.
+
+    python -m sim.bench_fly --episodes 2 --steps 8 --latency-steps 100 [--json]
+    python -m sim.bench_fly --quick
 """
 from __future__ import annotations
 
@@ -75,8 +84,10 @@ def env_episode(cfg, seed: int, actions: list[int] | None, steps: int, rng: np.r
         env.close()
 
 
-def mavlink_episode(cfg, seed: int, actions: list[int], instance: int, sets: list[str]):
-    """(total reward, map points, latencies ms) of the same actions flown through ``aerolidar sim``."""
+def mavlink_episode(cfg, seed: int, actions: list[int] | None, instance: int, sets: list[str],
+                    policy=None, steps: int | None = None, speedup: str = "4"):
+    """(total reward, map points, latencies ms, phase splits, summary extra) of ``actions`` (safety layer
+    off) or of ``policy`` for ``steps`` steps (safety layer on) flown through ``aerolidar sim``."""
     from mission.actions import action_count
     from mission.controller import MissionController
     from mission.lidar_driver import LidarDriver
@@ -84,10 +95,15 @@ def mavlink_episode(cfg, seed: int, actions: list[int], instance: int, sets: lis
     from mission.link import MavLink
     from mission.runlog import RunLog
     from sim.demo import Simulator
+    import copy
+    cfg = copy.deepcopy(cfg)
     folder = pathlib.Path(tempfile.mkdtemp(prefix="bench-fly-"))
-    args = argparse.Namespace(instance=instance, speedup="4", personality="px4", config=None,
-                              overrides=[*sets, "safety.enabled=false"], seed=seed)
-    cfg.safety.enabled = False
+    replay = policy is None
+    args = argparse.Namespace(instance=instance, speedup=speedup, personality="px4", config=None,
+                              overrides=[*sets, "safety.enabled=false"] if replay else list(sets), seed=seed)
+    if replay:
+        cfg.safety.enabled = False
+        policy, steps = ReplayPolicy(actions), len(actions)
     with Simulator(args, folder) as sim:
         sim.wait_ready(120)
         p = cfg.perception
@@ -95,20 +111,55 @@ def mavlink_episode(cfg, seed: int, actions: list[int], instance: int, sets: lis
         link = MavLink(f"udpin:127.0.0.1:{14540 + instance}", tlog=runlog.tlog, on_pose=runlog.record_pose)
         lidar = LidarDriver(f"udp:127.0.0.1:{2368 + instance}", beam_pattern(cfg.lidar),
                             reference_s=lambda: link.poses.latest_time_s if link.poses.latest_time_s > -np.inf else None)
-        ctl = MissionController(cfg, link, lidar, ReplayPolicy(actions), runlog, log=lambda s: None)
+        ctl = MissionController(cfg, link, lidar, policy, runlog, log=lambda s: None)
         try:
-            code = ctl.run(len(actions))
+            code = ctl.run(steps)
         finally:
             lidar.close()
             link.close()
-    if code != 0:
+    crashed = runlog.summary.collisions > 0
+    if code != 0 and not (crashed and not replay):      # a crash of the latency flight still counts
         raise RuntimeError(f"MAVLink flight failed (exit {code}); see {folder}/fly.log")
-    return runlog.summary.reward, len(ctl.map), list(ctl.timing.latencies_ms)
+    extra = {"exit_code": code, "collisions": runlog.summary.collisions, "steps": runlog.summary.steps,
+             "late_returns": lidar.late_returns, "early_rotations": lidar.early_rotations,
+             "map_rebuilds": ctl.feed.rebuilds, "folder": str(folder)}
+    return (runlog.summary.reward, len(ctl.map), list(ctl.timing.latencies_ms), list(ctl.timing.phases_ms),
+            extra)
+
+
+def latency_summary(latencies_ms: list[float], phases_ms: list[dict[str, float]]) -> dict:
+    """p50 / p99 / max of the latencies and the median and p99 of each phase (ms)."""
+    lat = np.asarray(latencies_ms, dtype=np.float64)
+    keys = sorted({k for ph in phases_ms for k in ph}, key=lambda k: [*_PHASES, k].index(k))
+    phases = {}
+    for k in keys:
+        v = np.array([ph[k] for ph in phases_ms if k in ph])
+        phases[k] = {"p50": float(np.median(v)), "p99": float(np.percentile(v, 99))}
+    out = {"samples": int(len(lat)), "phases_ms": phases}
+    for name, q in (("p50", 50), ("p99", 99), ("max", 100)):
+        out[f"{name}_ms"] = float(np.percentile(lat, q)) if len(lat) else None
+    out["target_p99_met"] = bool(len(lat) and out["p99_ms"] <= 20.0)
+    return out
+
+
+_PHASES = ["rx", "tail", "wake", "register", "insert", "reward", "observe", "decide"]
+
+
+def _load() -> list[float]:
+    try:
+        return [float(x) for x in pathlib.Path("/proc/loadavg").read_text().split()[:3]]
+    except OSError:
+        return []
 
 
 def _run(args: argparse.Namespace, cfg) -> int:
+    if args.quick:
+        args.episodes, args.steps = min(args.episodes, 1), min(args.steps, 4)
+        args.latency_steps = min(args.latency_steps, 10)
     rng = np.random.default_rng(args.seed)
-    rows, lat = [], []
+    rows, lat, phases = [], [], []
+    load_before = _load()
+    cpu0 = time.process_time()
     for e in range(args.episodes):
         seed = args.seed + e
         actions, env_r, env_n, collided = None, 0.0, 0, True
@@ -117,8 +168,9 @@ def _run(args: argparse.Namespace, cfg) -> int:
             if not collided:
                 break
         t0 = time.monotonic()
-        mav_r, mav_n, lats = mavlink_episode(cfg, seed, actions, args.instance, args.overrides)
+        mav_r, mav_n, lats, phs, _ = mavlink_episode(cfg, seed, actions, args.instance, args.overrides)
         lat += lats
+        phases += phs
         row = {"episode": e, "scene_seed": seed, "steps": len(actions), "actions": actions,
                "env_reward": env_r, "mavlink_reward": mav_r, "reward_rel_diff": abs(mav_r - env_r) / max(abs(env_r), 1e-9),
                "env_points": env_n, "mavlink_points": mav_n, "points_rel_diff": abs(mav_n - env_n) / max(env_n, 1),
@@ -128,18 +180,40 @@ def _run(args: argparse.Namespace, cfg) -> int:
             print(f"episode {e} (scene {seed}, {len(actions)} steps): reward env {env_r:.3f} mavlink {mav_r:.3f} "
                   f"({100 * row['reward_rel_diff']:.1f} %), points env {env_n} mavlink {mav_n} "
                   f"({100 * row['points_rel_diff']:.1f} %)", flush=True)
-    lat_a = np.array(lat)
-    result = {"episodes": rows,
+    flight = None
+    if args.latency_steps > 0:
+        from mission.policies import load_policy
+        policy = load_policy(args.latency_policy, cfg, seed=args.seed)
+        t0 = time.monotonic()
+        _, n, lats, phs, extra = mavlink_episode(cfg, args.seed, None, args.instance, args.overrides,
+                                                 policy=policy, steps=args.latency_steps)
+        lat += lats
+        phases += phs
+        flight = {"policy": args.latency_policy, "scene_seed": args.seed, "map_points": n,
+                  "wall_s": time.monotonic() - t0, **extra}
+        if not args.json:
+            print(f"latency flight ({pathlib.Path(args.latency_policy).name}, safety on): {extra['steps']} steps, {n} map points, "
+                  f"{extra['collisions']} collisions, {extra['early_rotations']} rotations complete on their last "
+                  f"firing, {extra['late_returns']} late returns, {extra['map_rebuilds']} map restores", flush=True)
+    latency = latency_summary(lat, phases)
+    latency["load_avg_before"], latency["load_avg_after"] = load_before, _load()
+    latency["bench_cpu_s"] = time.process_time() - cpu0
+    result = {"episodes": rows, "latency_flight": flight,
               "within_10_percent": all(r["reward_rel_diff"] <= 0.1 and r["points_rel_diff"] <= 0.1 for r in rows),
-              "latency_ms_p50": float(np.percentile(lat_a, 50)) if len(lat_a) else None,
-              "latency_ms_p99": float(np.percentile(lat_a, 99)) if len(lat_a) else None,
-              "latency_samples": int(len(lat_a))}
+              "latency_ms_p50": latency["p50_ms"], "latency_ms_p99": latency["p99_ms"],
+              "latency_samples": latency["samples"], "latency": latency}
     if args.json:
         print(json.dumps(result, indent=2))
     else:
         print(f"all episodes within 10 %: {result['within_10_percent']}")
-        print(f"scan-to-setpoint latency over {len(lat_a)} steps: p50 {result['latency_ms_p50']:.1f} ms, "
-              f"p99 {result['latency_ms_p99']:.1f} ms (target p99 ≤ 20 ms)")
+        if latency["samples"]:
+            print(f"scan-to-setpoint latency over {latency['samples']} steps: p50 {latency['p50_ms']:.1f} ms, "
+                  f"p99 {latency['p99_ms']:.1f} ms, max {latency['max_ms']:.1f} ms (target p99 ≤ 20 ms: "
+                  f"{'met' if latency['target_p99_met'] else 'NOT met'}); load average "
+                  f"{' '.join(f'{x:.2f}' for x in latency['load_avg_before'])} before, "
+                  f"{' '.join(f'{x:.2f}' for x in latency['load_avg_after'])} after")
+            print("  phase medians (p99), ms: " + ", ".join(f"{k} {v['p50']:.2f} ({v['p99']:.1f})"
+                                                          for k, v in latency["phases_ms"].items()))
     return 0 if result["within_10_percent"] else 1
 
 
@@ -148,6 +222,12 @@ def main(argv: list[str] | None = None, prog: str = "aerolidar bench fly") -> in
     parser.add_argument("--episodes", type=int, default=2)
     parser.add_argument("--steps", type=int, default=8)
     parser.add_argument("--seed", type=int, default=0, help="scene seed of the first episode")
+    parser.add_argument("--latency-steps", type=int, default=100,
+                        help="steps of the extra latency flight (0: none); its samples join the episodes'")
+    parser.add_argument("--latency-policy", default="greedy",
+                        help="policy of the latency flight: greedy (no collision in the evaluation, so the flight "
+                             "lasts), random, or a policy file such as policy/pretrained/default.json")
+    parser.add_argument("--quick", action="store_true", help="1 episode of 4 steps and a 10-step latency flight")
     parser.add_argument("--instance", type=int, default=77)
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     return run_cli(parser, argv, _run)
