@@ -73,6 +73,20 @@ class Scan:
         return int(self.time_s.shape[0])
 
 
+@dataclass
+class Returns:
+    """What a packet stream needs of N rays (see :meth:`LidarSim.cast_returns`): (N,) int64 ``sequence``,
+    (N,) int16 ``channel``, (N,) float32 ``range_m`` (NaN = no return), (N,) uint8 ``intensity``; the same
+    arrays as the :class:`Scan` of those rays."""
+    sequence: np.ndarray
+    channel: np.ndarray
+    range_m: np.ndarray
+    intensity: np.ndarray
+
+    def __len__(self) -> int:
+        return int(self.sequence.shape[0])
+
+
 def static_pose(position_ned, R_body_to_ned=None) -> PoseFn:
     """A ``pose_at`` for a vehicle at rest: the same (3,) position and (3, 3) attitude at every time."""
     p = np.asarray(position_ned, dtype=np.float64).reshape(3)
@@ -140,6 +154,15 @@ class LidarSim:
 
     def cast_sequences(self, pose_at: PoseFn, n0: int, count: int, pose_samples: str = "ray") -> Scan:
         """Cast the ``count`` firing sequences n0, n0+1, ... (N = count × channels rays); a stream's building block."""
+        return self._cast(pose_at, n0, count, pose_samples, True)
+
+    def cast_returns(self, pose_at: PoseFn, n0: int, count: int) -> Returns:
+        """:meth:`cast_sequences` with ``pose_samples="sequence"`` reduced to what Velodyne packets carry:
+        the same ranges and intensities (and the same random draws), without the per-ray times, azimuths
+        and points that a packet stream does not send (less to compute and write per ray)."""
+        return self._cast(pose_at, n0, count, "sequence", False)
+
+    def _cast(self, pose_at: PoseFn, n0: int, count: int, pose_samples: str, full: bool):
         if n0 < 0 or count < 0:
             raise LidarError(f"cast_sequences: need n0 ≥ 0 and count ≥ 0, got {n0}, {count}")
         if pose_samples not in ("ray", "sequence"):
@@ -149,16 +172,21 @@ class LidarSim:
         t_seq = seq * pat.firing_period_s
         rep, offsets, channels = self._layout(count)
         ray_seq = rep + n0                                   # == np.repeat(seq, channels)
-        times = ray_seq * pat.firing_period_s + offsets      # the same floats as repeat(t_seq) + tile(offsets)
+        lean = not full and count > 0 and cfg.backend == "embree" and hasattr(self.world, "cast_packed")
+        times = None if lean else ray_seq * pat.firing_period_s + offsets   # the floats of repeat(t_seq) + tile(offsets)
         if self._cyclic and count <= self._n_seq:     # a slice of the doubled table: views, no copies
             k, m = (n0 % self._n_seq) * pat.channels, count * pat.channels
-            az, d_body, o_body = self._table2[0][k:k + m].copy(), self._table2[1][k:k + m], self._table2[2][k:k + m]
+            az, d_body, o_body = self._table2[0][k:k + m], self._table2[1][k:k + m], self._table2[2][k:k + m]
+            if not lean:
+                az = az.copy()
         elif self._cyclic:
             idx = ((seq % self._n_seq)[:, None] * pat.channels + np.arange(pat.channels)).ravel()
             az, d_body, o_body = (a[idx] for a in self._table)
         else:
             az, d_body, o_body = self._beams(seq)
         if count == 0:
+            if not full:
+                return Returns(np.zeros(0, np.int64), np.zeros(0, np.int16), np.zeros(0, np.float32), np.zeros(0, np.uint8))
             return Scan(times, np.zeros(0, np.int16), az, np.zeros(0, np.float32), np.zeros(0, np.uint8),
                         np.zeros((0, 3)), np.zeros(0, np.int64))
         packed, dirs = False, None
@@ -176,7 +204,7 @@ class LidarSim:
                     buf = self.world.ray_buffer(d_body.shape[0])
                     dirs, origins = self._ray_scratch(d_body.shape[0])
                     norm_err = _rays_ned_interp_packed(d_body, o_body[:pat.channels], R, pos, frac, buf,
-                                                        dirs, origins)
+                                                        dirs, origins, full)   # lean: no float64 origins
         else:
             pos, R = self._pose(pose_at, times)
             dirs, origins = _rays_ned(d_body, o_body, R.reshape(-1, 3, 3), pos.reshape(-1, 3))
@@ -189,16 +217,18 @@ class LidarSim:
             hit_r, normals = self.world.cast(origins, dirs, cfg.max_range_m + 5.0 * sigma, backend=cfg.backend)
         hit_r = np.ascontiguousarray(hit_r, dtype=np.float32).reshape(-1)
         normals = np.ascontiguousarray(normals, dtype=np.float32)
-        if hit_r.shape != times.shape or normals.shape != dirs.shape:
+        if hit_r.shape != ray_seq.shape or normals.shape != dirs.shape:
             raise LidarError(f"world.cast returned shapes {hit_r.shape} and {normals.shape}, expected "
-                             f"{times.shape} and {dirs.shape}")
+                             f"{ray_seq.shape} and {dirs.shape}")
         noise = _EMPTY
         if sigma > 0:
             noise = self._rng.standard_normal(hit_r.shape)
             noise *= sigma                                   # in place: the same floats as sigma * draw
         keep_u = self._rng.random(hit_r.shape) if cfg.dropout > 0 else _EMPTY
         r, inten, points = _returns(hit_r, normals, dirs, origins, noise, keep_u, float(cfg.dropout),
-                                    float(cfg.min_range_m), float(cfg.max_range_m), float(cfg.reflectivity))
+                                    float(cfg.min_range_m), float(cfg.max_range_m), float(cfg.reflectivity), full)
+        if not full:
+            return Returns(ray_seq, channels.copy(), r, inten)
         return Scan(time_s=times, channel=channels.copy(), azimuth_rad=az, range_m=r,
                     intensity=inten, points_ned=points, sequence=ray_seq)
 
@@ -288,11 +318,12 @@ def _rays_ned_interp(d_body, o_body, R, pos, frac):  # pragma: no cover - compil
 
 
 @numba.njit(cache=True, nogil=True)
-def _rays_ned_interp_packed(d_body, o_chan, R, pos, frac, out, dirs, orig):  # pragma: no cover - compiled
+def _rays_ned_interp_packed(d_body, o_chan, R, pos, frac, out, dirs, orig, write_orig):  # pragma: no cover
     """:func:`_rays_ned_interp` in one pass that writes the float64 (N, 3) directions ``dirs`` and origins
     ``orig`` and also ``out`` (N, 6) float32 [origin, direction] (the raycaster's ray buffer); returns
     the largest |‖d‖² - 1| of the directions (NaN if any is not finite), as :func:`sim.scenes.rays.pack_rays`.
-    ``o_chan`` (C, 3): the body-frame emitter of each channel (the same in every sequence)."""
+    ``o_chan`` (C, 3): the body-frame emitter of each channel (the same in every sequence). ``write_orig``
+    False: ``orig`` is left as it was (``out`` holds the origins, in float32)."""
     c_n = frac.shape[0]
     n_seq = d_body.shape[0] // c_n
     worst = 0.0
@@ -318,7 +349,8 @@ def _rays_ned_interp_packed(d_body, o_chan, R, pos, frac, out, dirs, orig):  # p
             s = 1.0 / math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
             d0 *= s; d1 *= s; d2 *= s
             dirs[i, 0] = d0; dirs[i, 1] = d1; dirs[i, 2] = d2
-            orig[i, 0] = o0; orig[i, 1] = o1; orig[i, 2] = o2
+            if write_orig:
+                orig[i, 0] = o0; orig[i, 1] = o1; orig[i, 2] = o2
             out[i, 0] = o0; out[i, 1] = o1; out[i, 2] = o2
             out[i, 3] = d0; out[i, 4] = d1; out[i, 5] = d2
             err = abs(d0 * d0 + d1 * d1 + d2 * d2 - 1.0)
@@ -328,12 +360,14 @@ def _rays_ned_interp_packed(d_body, o_chan, R, pos, frac, out, dirs, orig):  # p
 
 
 @numba.njit(cache=True, nogil=True)
-def _returns(hit_r, normals, dirs, orig, noise, keep_u, dropout, r_min, r_max, reflectivity):  # pragma: no cover
-    """Noisy ranges (N,) float32 (NaN = none), intensities (N,) uint8 and (N, 3) points (NaN rows)."""
+def _returns(hit_r, normals, dirs, orig, noise, keep_u, dropout, r_min, r_max, reflectivity,
+             want_points):  # pragma: no cover - compiled
+    """Noisy ranges (N,) float32 (NaN = none), intensities (N,) uint8 and (N, 3) points (NaN rows; (0, 3)
+    and ``orig`` unread when not ``want_points``)."""
     n = hit_r.shape[0]
     rng = np.empty(n, dtype=np.float32)
     inten = np.zeros(n, dtype=np.uint8)
-    pts = np.empty((n, 3))
+    pts = np.empty((n if want_points else 0, 3))
     has_noise, has_drop = noise.shape[0] > 0, keep_u.shape[0] > 0
     for i in range(n):
         r = np.float64(hit_r[i])
@@ -347,13 +381,15 @@ def _returns(hit_r, normals, dirs, orig, noise, keep_u, dropout, r_min, r_max, r
             v = np.rint(reflectivity * min(c, 1.0))
             inten[i] = np.uint8(min(max(v, 0.0), 255.0))
             rng[i] = r
-            for a in range(3):
-                pts[i, a] = orig[i, a] + r * dirs[i, a]
+            if want_points:
+                for a in range(3):
+                    pts[i, a] = orig[i, a] + r * dirs[i, a]
         else:
             rng[i] = np.nan
-            pts[i, 0] = np.nan
-            pts[i, 1] = np.nan
-            pts[i, 2] = np.nan
+            if want_points:
+                pts[i, 0] = np.nan
+                pts[i, 1] = np.nan
+                pts[i, 2] = np.nan
     return rng, inten, pts
 
 

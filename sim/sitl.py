@@ -162,8 +162,8 @@ class Sitl:
             return None
         stream = make_streamer(self.cfg, self.world, self.vehicle, instance=self.instance, host=host, seed=self.seed)
         warm = make_streamer(self.cfg, self.world, self.vehicle, instance=self.instance, host=host, seed=self.seed)
-        try:                                     # numba compiles (or loads) the ray kernels here, not in the loop
-            warm.lidar.cast_sequences(self.vehicle.pose_at, 0, 48, pose_samples="sequence")   # nothing is sent
+        try:                             # numba compiles (or loads) the ray and packet kernels here, not in the loop
+            warm.encoder.feed(warm.lidar.cast_returns(self.vehicle.pose_at, 0, 48))   # nothing is sent
         finally:
             warm.close()
         return stream
@@ -201,8 +201,7 @@ class Sitl:
             self.lidar.advance(ap.t)
             self._lidar_next = ap.t + ap.cfg.lidar_send_period_s
         ap.flush_changes()
-        for link in self.links:
-            ap.stream(link)
+        ap.stream_all()
         self.stats.steps += 1
 
     def run(self, stop: Optional[threading.Event] = None, duration_s: Optional[float] = None) -> SitlStats:
@@ -221,6 +220,8 @@ class Sitl:
                 wait = due - time.monotonic()
                 if wait <= 0 or stop.is_set():
                     break
+                # then read again: a stamp taken after select() returned could postdate a datagram that
+                # arrived since, and the latency figures count steps from the last read before each step
                 select.select(socks, [], [], min(wait, 0.05))
             self.step(polled)
             if paced and time.monotonic() - due > 0.25:      # cannot keep up: re-anchor, do not race to catch up

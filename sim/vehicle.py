@@ -273,8 +273,11 @@ class Vehicle:
         self._target_yaw: Optional[float] = None
         self._target_yaw_rate = 0.0
         self.last_collision: Optional[Collision] = None
-        self._hist = np.zeros((history, 7))       # t, n, e, d, roll, pitch, yaw
-        self._hist_n, self._hist_i = 0, 0
+        self._hist_len = int(history)
+        self._hist = np.zeros((2 * self._hist_len, 7))   # t, n, e, d, roll, pitch, yaw: a ring written twice
+        self._hist_t = np.zeros(2 * self._hist_len)       # its times, contiguous (searched by pose_at)
+        self._hist_n, self._hist_i = 0, 0                # (row i and i + len), so any window is a view
+        self._kin: Optional[tuple] = None
         self._record()
 
     # ---------------------------------------------------------------- setpoints
@@ -282,6 +285,14 @@ class Vehicle:
     def state(self) -> VehicleState:
         return VehicleState(self._t, self._p.copy(), self._v.copy(), self._a.copy(), self._yaw,
                             self._roll, self._pitch, self._yaw_rate, self._landed)
+
+    def kinematics(self) -> tuple[float, ...]:
+        """The current state as Python floats: (t, north, east, down, v_north, v_east, v_down, roll, pitch,
+        yaw, yaw_rate); the same tuple object until the state changes (cheap to poll every step)."""
+        if self._kin is None:
+            self._kin = (self._t, *self._p.tolist(), *self._v.tolist(), self._roll, self._pitch, self._yaw,
+                         self._yaw_rate)
+        return self._kin
 
     @property
     def position_ned(self) -> np.ndarray:
@@ -457,6 +468,26 @@ class Vehicle:
         last = chunk[-1]
         self._t, self._p, self._v, self._a = float(last[0]), last[1:4].copy(), last[4:7].copy(), last[7:10].copy()
         self._yaw, self._yaw_rate, self._landed = float(last[10]), float(last[11]), bool(last[12])
+        self._kin = None
+        n, i = self._hist_len, self._hist_i
+        if k == 1:                    # a physics step: the same numpy functions on scalars, without the arrays
+            if last[12] > 0:
+                roll = pitch = 0.0
+            else:
+                cy, sy = np.cos(last[10]), np.sin(last[10])
+                a_fwd = cy * last[7] + sy * last[8]
+                a_right = -sy * last[7] + cy * last[8]
+                up = GRAVITY_M_S2 - last[9]
+                pitch, roll = float(np.arctan2(-a_fwd, up)), float(np.arctan2(a_right, np.hypot(a_fwd, up)))
+            self._roll, self._pitch = roll, pitch
+            row = self._hist[i]
+            row[0:4] = last[0:4]
+            row[4], row[5], row[6] = roll, pitch, last[10]
+            self._hist[i + n] = row
+            self._hist_t[i] = self._hist_t[i + n] = last[0]
+            self._hist_i = (i + 1) % n
+            self._hist_n = min(self._hist_n + 1, n)
+            return
         rows = np.empty((k, 7))
         rows[:, 0:4] = chunk[:, 0:4]
         rows[:, 6] = chunk[:, 10]
@@ -468,14 +499,17 @@ class Vehicle:
         rows[:, 5] = np.where(on_ground, 0.0, np.arctan2(-a_fwd, up))
         rows[:, 4] = np.where(on_ground, 0.0, np.arctan2(a_right, np.hypot(a_fwd, up)))
         self._roll, self._pitch = float(rows[-1, 4]), float(rows[-1, 5])
-        n = len(self._hist)
         if k >= n:
-            self._hist[:] = rows[-n:]
+            self._hist[:n] = rows[-n:]
+            self._hist[n:] = rows[-n:]
+            self._hist_t[:] = self._hist[:, 0]
             self._hist_i, self._hist_n = 0, n
             return
-        idx = (self._hist_i + np.arange(k)) % n
+        idx = (i + np.arange(k)) % n
         self._hist[idx] = rows
-        self._hist_i = (self._hist_i + k) % n
+        self._hist[idx + n] = rows
+        self._hist_t[idx] = self._hist_t[idx + n] = rows[:, 0]
+        self._hist_i = (i + k) % n
         self._hist_n = min(self._hist_n + k, n)
 
     def _check_dt(self, dt_s: Any) -> float:
@@ -485,15 +519,21 @@ class Vehicle:
 
     # ---------------------------------------------------------------- trajectory
     def _record(self) -> None:
-        self._hist[self._hist_i] = (self._t, *self._p, self._roll, self._pitch, self._yaw)
-        self._hist_i = (self._hist_i + 1) % len(self._hist)
-        self._hist_n = min(self._hist_n + 1, len(self._hist))
+        n, i = self._hist_len, self._hist_i
+        self._hist[i] = self._hist[i + n] = (self._t, *self._p, self._roll, self._pitch, self._yaw)
+        self._hist_t[i] = self._hist_t[i + n] = self._t
+        self._hist_i = (i + 1) % n
+        self._hist_n = min(self._hist_n + 1, n)
+
+    def _history(self) -> np.ndarray:
+        """(K, 7) view of the recorded samples in time order (see :meth:`trajectory`)."""
+        if self._hist_n < self._hist_len:
+            return self._hist[:self._hist_n]
+        return self._hist[self._hist_i:self._hist_i + self._hist_len]
 
     def trajectory(self) -> np.ndarray:
         """(K, 7) recorded samples in time order: t, north, east, down, roll, pitch, yaw."""
-        if self._hist_n < len(self._hist):
-            return self._hist[:self._hist_n].copy()
-        return np.roll(self._hist, -self._hist_i, axis=0)
+        return self._history().copy()
 
     def pose_at(self, times_s: Any) -> tuple[np.ndarray, np.ndarray]:
         """Interpolated poses at (N,) ``times_s``: positions (N, 3) NED and R_body_to_ned (N, 3, 3).
@@ -501,19 +541,31 @@ class Vehicle:
         Times outside the recorded history take the nearest recorded pose (the vehicle hovers).
         """
         times = np.atleast_1d(np.asarray(times_s, dtype=np.float64))
-        if times.ndim != 1 or not np.all(np.isfinite(times)):
+        n = len(times)
+        t_lo, t_hi = (float(times.min()), float(times.max())) if times.ndim == 1 and n else (0.0, 0.0)
+        if times.ndim != 1 or not (math.isfinite(t_lo) and math.isfinite(t_hi)):    # NaN spreads to min/max
             raise VehicleError(f"pose_at: times_s must be a 1-D array of finite seconds, got shape {times.shape}")
-        h = self.trajectory()
-        if len(times):                    # only the samples around the asked window matter
-            lo = max(0, int(np.searchsorted(h[:, 0], times.min(), "right")) - 1)
-            hi = int(np.searchsorted(h[:, 0], times.max(), "left")) + 1
-            h = h[lo:hi]
-        out = np.empty((len(times), 6))
-        for k in range(6):
-            col = np.unwrap(h[:, 6]) if k == 5 else h[:, k + 1]
-            out[:, k] = np.interp(times, h[:, 0], col)
-        return out[:, :3], rotation_body_to_ned(out[:, 3], out[:, 4], out[:, 5])
+        h = self._history()
+        if n:                             # only the samples around the asked window matter
+            t = self._hist_t[self._hist_i:self._hist_i + len(h)] if len(h) == self._hist_len else self._hist_t[:len(h)]
+            lo = max(0, int(t.searchsorted(t_lo, "right")) - 1)
+            h = h[lo:int(t.searchsorted(t_hi, "left")) + 1]
+        out = np.empty((6, n))
+        for k in range(5):
+            out[k] = np.interp(times, h[:, 0], h[:, k + 1])
+        out[5] = np.interp(times, h[:, 0], _unwrap(h[:, 6]))
+        return out[:3].T, _rotations(out[3], out[4], out[5])
 
+
+def _unwrap(yaw: np.ndarray) -> np.ndarray:
+    """``np.unwrap(yaw)``, the same floats, without its dozen array operations when no step jumps by π or
+    more (every window of a vehicle's history: its yaw rate is limited)."""
+    y = yaw.tolist()
+    if any(not abs(b - a) < math.pi for a, b in zip(y, y[1:])):
+        return np.unwrap(yaw)
+    out = yaw.copy()
+    out[1:] += 0.0                        # np.unwrap adds its zero corrections (turns -0.0 into 0.0)
+    return out
 
 __all__ = ["Collision", "FlightResult", "Vehicle", "VehicleError", "VehicleState", "attitude_from_accel",
            "rotation_body_to_ned", "GRAVITY_M_S2"]

@@ -32,10 +32,10 @@ import numba
 import numpy as np
 
 from mission.lidar_models import BeamPattern
-from mission.velodyne import (BLOCK_FLAG, BLOCKS_PER_PACKET, HOUR_US, PACKET_DTYPE, PACKET_SIZE, RETURN_MODES,
+from mission.velodyne import (BLOCKS_PER_PACKET, HOUR_US, PACKET_SIZE, RETURN_MODES,
                               SLOTS_PER_BLOCK, PacketFormat, packet_format)
 from mission.config import Config
-from sim.lidar import LidarSim, PoseFn, RayCaster, Scan
+from sim.lidar import LidarSim, PoseFn, RayCaster, Returns, Scan
 
 
 class EncodeError(ValueError):
@@ -72,17 +72,18 @@ class PacketEncoder:
         """Sim seconds between two packets."""
         return self.fmt.sequences_per_packet * self.pattern.firing_period_s
 
-    def feed(self, scan: Scan) -> list[EncodedPacket]:
-        """Encode one scan; the last packet is held back if the scan does not fill it (see :meth:`flush`)."""
+    def feed(self, scan: Scan | Returns) -> list[EncodedPacket]:
+        """Encode one scan (its sequence, channel, range and intensity); the last packet is held back if the
+        scan does not fill it (see :meth:`flush`)."""
         n = len(scan)
         if n == 0:
             return []
         fmt, S, C = self.fmt, self.fmt.sequences_per_packet, self.fmt.channels
         seq = np.asarray(scan.sequence, dtype=np.int64)
-        ch = np.asarray(scan.channel, dtype=np.int64)
+        ch = _as(scan.channel, _INDEX_TYPES, np.int64)          # a scan's int16 and float32 go in as they are
         if ch.min() < 0 or ch.max() >= C:
             raise EncodeError(f"scan has channel ids up to {int(ch.max())}, the {fmt.model} has {C}")
-        r = np.asarray(scan.range_m, dtype=np.float64)
+        r = _as(scan.range_m, _RANGE_TYPES, np.float64)        # (float32 -> float64 is exact)
         inten = np.asarray(scan.intensity, dtype=np.uint8)
         p_first, p_last = int(seq.min() // S), int(seq.max() // S)
         n_pk = p_last - p_first + 1
@@ -119,27 +120,45 @@ class PacketEncoder:
             return []
         pat, fmt = self.pattern, self.fmt
         S, T = fmt.sequences_per_packet, pat.firing_period_s
-        rec = np.zeros(len(packet_index), dtype=PACKET_DTYPE)
-        blocks = rec["blocks"]
-        blocks["flag"] = BLOCK_FLAG
         first_seq = packet_index[:, None] * S + np.arange(BLOCKS_PER_PACKET)[None, :] * fmt.sequences_per_block
         n_rot = 2.0 * math.pi / pat.azimuth_step_rad
         if abs(n_rot - round(n_rot)) < 1e-6:      # exact on a repeating grid
             az = (first_seq % int(round(n_rot))) * pat.azimuth_step_rad
         else:
             az = (first_seq * pat.azimuth_step_rad) % (2.0 * math.pi)
-        blocks["azimuth"] = np.rint(np.degrees(az) * 100.0).astype(np.int64) % 36000
-        shape = (len(packet_index), BLOCKS_PER_PACKET, SLOTS_PER_BLOCK)
-        blocks["returns"]["distance"] = dist.reshape(shape)
-        blocks["returns"]["reflectivity"] = refl.reshape(shape)
+        azimuth = np.rint(np.degrees(az) * 100.0).astype(np.int64) % 36000
         t0 = packet_index * S * T
-        rec["timestamp"] = (np.rint((t0 % 3600.0) * 1e6).astype(np.int64) % HOUR_US).astype(np.uint32)
-        rec["return_mode"] = self.mode_byte
-        rec["product"] = fmt.product_id
-        raw = rec.tobytes()
+        stamp = np.rint((t0 % 3600.0) * 1e6).astype(np.int64) % HOUR_US
+        raw = np.empty((len(packet_index), PACKET_SIZE), dtype=np.uint8)
+        _write_packets(azimuth, dist, refl, stamp, self.mode_byte, fmt.product_id, raw)
+        raw = raw.tobytes()
         starts, ends = t0.tolist(), (t0 + S * T).tolist()         # Python floats, no per-item numpy scalars
         return [EncodedPacket(raw[i * PACKET_SIZE:(i + 1) * PACKET_SIZE], starts[i], ends[i])
                 for i in range(len(packet_index))]
+
+
+@numba.njit(cache=True, nogil=True)
+def _write_packets(azimuth, dist, refl, stamp, mode_byte, product, out):  # pragma: no cover - compiled
+    """The bytes of P data packets (layout :data:`mission.velodyne.PACKET_DTYPE`, little-endian) into
+    ``out`` (P, 1206) uint8: per block the flag FF EE, the azimuth (P, 12) in 0.01°, then 32 returns of
+    distance (P, 384) uint16 and reflectivity (P, 384) uint8; then the timestamp (P,) µs, the return-mode
+    and product bytes. One pass instead of a structured array's strided field copies."""
+    for p in range(out.shape[0]):
+        row = out[p]
+        for b in range(BLOCKS_PER_PACKET):
+            o = b * (4 + 3 * SLOTS_PER_BLOCK)
+            a = azimuth[p, b]
+            row[o], row[o + 1] = 0xFF, 0xEE
+            row[o + 2], row[o + 3] = a & 0xFF, (a >> 8) & 0xFF
+            o += 4
+            for j in range(SLOTS_PER_BLOCK):
+                d = dist[p, b * SLOTS_PER_BLOCK + j]
+                row[o], row[o + 1], row[o + 2] = d & 0xFF, d >> 8, refl[p, b * SLOTS_PER_BLOCK + j]
+                o += 3
+        o = BLOCKS_PER_PACKET * (4 + 3 * SLOTS_PER_BLOCK)
+        ts = stamp[p]
+        row[o], row[o + 1], row[o + 2], row[o + 3] = ts & 0xFF, (ts >> 8) & 0xFF, (ts >> 16) & 0xFF, (ts >> 24) & 0xFF
+        row[o + 4], row[o + 5] = mode_byte, product
 
 
 @numba.njit(cache=True, nogil=True)
@@ -163,6 +182,16 @@ def _scatter_returns(seq, ch, r, inten, unit_m, p_first, S, seq_per_block, C, sl
         slot = base + ch[i]
         dist[pk, slot] = np.uint16(u)
         refl[pk, slot] = inten[i] if u > 0.0 else np.uint8(0)
+
+
+_INDEX_TYPES = tuple(np.dtype(t) for t in (np.int16, np.int32, np.int64, np.uint8, np.uint16, np.uint32))
+_RANGE_TYPES = (np.dtype(np.float32), np.dtype(np.float64))
+
+
+def _as(values, kinds: tuple, default) -> np.ndarray:
+    """``values`` as an array, unconverted if its dtype is one of ``kinds``, else as ``default``."""
+    a = np.asarray(values)
+    return a if a.dtype in kinds else a.astype(default)
 
 
 def encode_packets(scan: Scan, pattern: BeamPattern, return_mode: str = "strongest") -> list[bytes]:
@@ -331,7 +360,7 @@ class LidarStream:
         if count > 2 * self._n_rot:
             self._send_all(self.encoder.flush())
             self._next_n, count = last - 2 * self._n_rot + 1, 2 * self._n_rot
-        scan = self.lidar.cast_sequences(self.pose_at, self._next_n, count, pose_samples="sequence")
+        scan = self.lidar.cast_returns(self.pose_at, self._next_n, count)
         self.rotations += (last + 1) // self._n_rot - self._next_n // self._n_rot
         self._next_n = last + 1
         return self._send_all(self.encoder.feed(scan))

@@ -67,6 +67,8 @@ class Autopilot:
                                                       M.MAVLINK_MSG_ID_EXTENDED_SYS_STATE,
                                                       M.MAVLINK_MSG_ID_BATTERY_STATUS)})
         self.streams = {id(link): telemetry.Streams(rates) for link in links}
+        self._kin_src: Optional[tuple] = None         # the vehicle state self._kin was computed from
+        self._kin: Optional[telemetry.Kinematics] = None
         self.dropped = 0                              # messages whose handling failed
         self.pending_arrivals: list[float] = []       # wall arrival times of setpoints applied this step
         self.latencies_s: list[float] = []            # wall s from a setpoint's arrival to the step that flew it
@@ -105,6 +107,18 @@ class Autopilot:
         """(3,) vehicle position, local NED from home."""
         return self.vehicle.position_ned - self.origin
 
+    def kinematics(self) -> telemetry.Kinematics:
+        """The vehicle's state as the telemetry reports it (local frame, Python floats); computed once per
+        vehicle state, however many messages and links report it."""
+        src = self.vehicle.kinematics()
+        if src is not self._kin_src:
+            _t, n, e, d, vn, ve, vd, roll, pitch, yaw, yaw_rate = src
+            o = self.origin.tolist()
+            n, e, d = n - o[0], e - o[1], d - o[2]
+            self._kin = telemetry.Kinematics(n, e, d, vn, ve, vd, roll, pitch, yaw, yaw_rate, *self.geodetic((n, e, d)))
+            self._kin_src = src
+        return self._kin
+
     def geodetic(self, local_ned) -> tuple[float, float, float]:
         return telemetry.ned_to_geodetic(float(local_ned[0]), float(local_ned[1]), float(local_ned[2]),
                                          self.cfg.home_lat_deg, self.cfg.home_lon_deg, self.cfg.home_alt_m)
@@ -132,13 +146,25 @@ class Autopilot:
             self.say(SEV_WARNING, f"Signing: ignored {pending} unsigned/bad msg on {link.name}"[:50],
                      key=f"unsigned-{link.name}", every_s=self.cfg.signing_notice_s)
 
-    def stream(self, link: UdpLink) -> None:
-        """Send what is due on ``link`` (HEARTBEAT at once after any arm/mode/status change)."""
+    def stream(self, link: UdpLink, built: Optional[dict] = None) -> None:
+        """Send what is due on ``link`` (HEARTBEAT at once after any arm/mode/status change).
+        ``built``: message id -> message already built at this sim time (filled in; see :meth:`stream_all`)."""
         streams = self.streams[id(link)]
         for msg_id in streams.due(self.t):
             if msg_id == M.MAVLINK_MSG_ID_HOME_POSITION and not self.gps_ready:
                 continue                                 # no home before the GPS fix
-            link.send(telemetry.BUILDERS[msg_id](self))
+            msg = built.get(msg_id) if built is not None else None
+            if msg is None:
+                msg = telemetry.BUILDERS[msg_id](self)
+                if built is not None:
+                    built[msg_id] = msg
+            link.send(msg)
+
+    def stream_all(self) -> None:
+        """:meth:`stream` on every link; a message due on several links at once is built once."""
+        built: dict = {}
+        for link in self.links:
+            self.stream(link, built)
 
     def flush_changes(self) -> None:
         """If arming, mode or status changed since the last call, send a HEARTBEAT on every link now."""

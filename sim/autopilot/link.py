@@ -14,6 +14,10 @@ and never make their sender the peer. MAVLink 1 cannot be signed, so a v1 peer i
 
 Arrival times come from the kernel (``SO_TIMESTAMPNS``) where available, so latency figures
 include the time a datagram waited in the socket buffer.
+
+Framing: an unsigned link frames what it sends itself (:func:`frame`: the payload from pymavlink's
+generated ``pack``, header and CRC by ``struct`` and fastcrc), the same bytes as ``MAVLink.send`` in a
+third of its time; a signed link, or a machine without fastcrc, sends through pymavlink.
 """
 from __future__ import annotations
 
@@ -29,6 +33,11 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 from mission import signing as _signing
 
 SYSTEM_ID, COMPONENT_ID = 1, 1
+_mcrf4xx = getattr(mavlink, "mcrf4xx", None)        # fastcrc's CRC-16/MCRF4XX (MAVLink's X.25), if installed
+_HEADER_V2 = struct.Struct("<BBBBBBBHB")
+_HEADER_V1 = struct.Struct("<BBBBBB")
+_CRC = struct.Struct("<H")
+_CRC_EXTRA = [bytes((i,)) for i in range(256)]
 _SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35)
 _ANC_SIZE = socket.CMSG_SPACE(16)
 
@@ -56,6 +65,30 @@ class _NullFile:
 class _Parser(mavlink.MAVLink):
     """pymavlink's parser with the signature checked before the replay timestamp is recorded."""
     check_signature = _signing.check_signature
+
+
+def _take_payload(_mav, _crc_extra, payload, force_mavlink1=False):
+    return payload
+
+
+def frame(msg, seq: int, src_system: int, src_component: int, mavlink1: bool = False) -> bytes:
+    """The unsigned MAVLink frame of ``msg`` with sequence number ``seq``, byte for byte what pymavlink's
+    ``MAVLink.send`` writes: v2 with the payload's trailing zeros trimmed (one byte kept), or v1 untrimmed.
+    Needs fastcrc (``mavlink.mcrf4xx``)."""
+    msg._pack = _take_payload              # for this call, the generated pack() hands back its payload
+    try:
+        payload = msg.pack(None)
+    finally:
+        del msg._pack
+    msg_id = msg.get_msgId()            # not msg.id: some messages have a field named id
+    if mavlink1:
+        header = _HEADER_V1.pack(mavlink.PROTOCOL_MARKER_V1, len(payload), seq, src_system, src_component, msg_id)
+    else:
+        payload = payload.rstrip(b"\0") or payload[:1]
+        header = _HEADER_V2.pack(mavlink.PROTOCOL_MARKER_V2, len(payload), 0, 0, seq, src_system, src_component,
+                                 msg_id & 0xFFFF, msg_id >> 16)
+    body = header + payload
+    return body + _CRC.pack(_mcrf4xx(body[1:] + _CRC_EXTRA[msg.crc_extra], 0xFFFF))
 
 
 class _SocketFile:
@@ -97,6 +130,7 @@ class UdpLink:
         self.mav = mavlink.MAVLink(_SocketFile(self), SYSTEM_ID, COMPONENT_ID)
         self.mav.robust_parsing = True
         self.signed = signing_key is not None
+        self._own_framing = not self.signed and _mcrf4xx is not None
         if self.signed:
             try:
                 _signing.install(self.mav, signing_key, link_id=link_id)
@@ -179,7 +213,15 @@ class UdpLink:
         if self.peer_v1 and msg.get_msgId() > 255:
             return False
         try:
-            self.mav.send(msg, force_mavlink1=self.peer_v1)
+            if self._own_framing:               # what MAVLink.send does, framed by frame()
+                mav = self.mav
+                buf = frame(msg, mav.seq, mav.srcSystem, mav.srcComponent, self.peer_v1)
+                self.sock.sendto(buf, self.peer)
+                mav.seq = (mav.seq + 1) % 256
+                mav.total_packets_sent += 1
+                mav.total_bytes_sent += len(buf)
+            else:
+                self.mav.send(msg, force_mavlink1=self.peer_v1)
         except (OSError, struct.error, ValueError, TypeError):
             self.stats.send_errors += 1
             return False

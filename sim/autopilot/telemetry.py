@@ -8,7 +8,7 @@ flat-earth (equirectangular) offset, exact enough over a few kilometres.
 from __future__ import annotations
 
 import math
-from typing import TYPE_CHECKING, Callable
+from typing import TYPE_CHECKING, Callable, NamedTuple
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
@@ -27,6 +27,24 @@ SENSORS = (M.MAV_SYS_STATUS_SENSOR_3D_GYRO | M.MAV_SYS_STATUS_SENSOR_3D_ACCEL | 
            | M.MAV_SYS_STATUS_AHRS | M.MAV_SYS_STATUS_SENSOR_BATTERY | M.MAV_SYS_STATUS_PREARM_CHECK
            | M.MAV_SYS_STATUS_GEOFENCE)
 _NEEDS_FIX = M.MAV_SYS_STATUS_SENSOR_GPS | M.MAV_SYS_STATUS_PREARM_CHECK
+
+
+class Kinematics(NamedTuple):
+    """What the position and attitude messages report, as Python floats: the vehicle's local NED position
+    from home (m) and velocity (m/s), its attitude (rad, rad/s) and its geodetic position (deg, m AMSL)."""
+    north_m: float
+    east_m: float
+    down_m: float
+    v_north_m_s: float
+    v_east_m_s: float
+    v_down_m_s: float
+    roll_rad: float
+    pitch_rad: float
+    yaw_rad: float
+    yaw_rate_rad_s: float
+    lat_deg: float
+    lon_deg: float
+    alt_m: float
 
 
 def ned_to_geodetic(north_m: float, east_m: float, down_m: float,
@@ -70,31 +88,30 @@ def sys_status(ap: "Autopilot"):
 
 
 def attitude(ap: "Autopilot"):
-    s = ap.vehicle.state
-    return M.MAVLink_attitude_message(_ms(ap), s.roll_rad, s.pitch_rad, s.yaw_rad, 0.0, 0.0, s.yaw_rate_rad_s)
+    k = ap.kinematics()
+    return M.MAVLink_attitude_message(_ms(ap), k.roll_rad, k.pitch_rad, k.yaw_rad, 0.0, 0.0, k.yaw_rate_rad_s)
 
 
 def local_position_ned(ap: "Autopilot"):
-    p, v = ap.local_position(), ap.vehicle.state.velocity_ned
-    return M.MAVLink_local_position_ned_message(_ms(ap), *map(float, p), *map(float, v))
+    k = ap.kinematics()
+    return M.MAVLink_local_position_ned_message(_ms(ap), k.north_m, k.east_m, k.down_m,
+                                                k.v_north_m_s, k.v_east_m_s, k.v_down_m_s)
 
 
 def global_position_int(ap: "Autopilot"):
-    p, s = ap.local_position(), ap.vehicle.state
-    lat, lon, alt = ap.geodetic(p)
-    v = s.velocity_ned
+    k = ap.kinematics()
     return M.MAVLink_global_position_int_message(
-        _ms(ap), int(round(lat * 1e7)), int(round(lon * 1e7)), int(round(alt * 1000)),
-        int(round(-p[2] * 1000)), int(round(v[0] * 100)), int(round(v[1] * 100)), int(round(v[2] * 100)),
-        _cdeg(s.yaw_rad))
+        _ms(ap), int(round(k.lat_deg * 1e7)), int(round(k.lon_deg * 1e7)), int(round(k.alt_m * 1000)),
+        int(round(-k.down_m * 1000)), int(round(k.v_north_m_s * 100)), int(round(k.v_east_m_s * 100)),
+        int(round(k.v_down_m_s * 100)), _cdeg(k.yaw_rad))
 
 
 def gps_raw_int(ap: "Autopilot"):
-    p, v = ap.local_position(), ap.vehicle.state.velocity_ned
-    lat, lon, alt = ap.geodetic(p)
+    k = ap.kinematics()
+    lat, lon, alt = k.lat_deg, k.lon_deg, k.alt_m
     fix = M.GPS_FIX_TYPE_3D_FIX if ap.gps_ready else M.GPS_FIX_TYPE_NO_FIX
-    ground = math.hypot(v[0], v[1])
-    cog = _cdeg(math.atan2(v[1], v[0])) if ground > 0.1 else 65535
+    ground = math.hypot(k.v_north_m_s, k.v_east_m_s)
+    cog = _cdeg(math.atan2(k.v_east_m_s, k.v_north_m_s)) if ground > 0.1 else 65535
     return M.MAVLink_gps_raw_int_message(int(ap.t * 1e6), fix, int(round(lat * 1e7)), int(round(lon * 1e7)),
                                          int(round(alt * 1000)), 70, 100, int(round(ground * 100)), cog,
                                          14 if ap.gps_ready else 0)
