@@ -15,8 +15,11 @@ answers it is sent) is measured on every MAVLink step, and a p99 of a few sample
 maximum, so after the fidelity episodes one more flight of ``--latency-steps`` steps (default 100:
 the paper's T) flies the controller as it is deployed (safety layer on, ``--latency-policy``, default
 greedy, which does not collide, so the flight lasts; a collision ends it early, its samples still
-count) to collect enough. It prints p50 / p99 / max over all samples (target p99 ≤ 20 ms
-with a VLP-16) and the median and p99 of each phase of the split (see :mod:`mission.controller`),
+count) to collect enough; the figures are that flight's (without it, the episodes'). Its simulator
+sends the LIDAR packets every physics step (``--latency-send-period 0.02``; the config's default batches
+0.05 s, 37 packets, to save simulator CPU): latency counts from a scan's last packet, and a real VLP-16
+sends one every 1.33 ms, so a long batch would add the decoding of its own burst to the figure. It prints
+p50 / p99 / max (target p99 ≤ 20 ms with a VLP-16) and the median and p99 of each phase of the split (see :mod:`mission.controller`),
 with the ``uptime`` load averages around the run. ``--quick`` is a small run for tests.
 
     python -m sim.bench_fly --episodes 2 --steps 8 --latency-steps 100 [--json]
@@ -185,11 +188,15 @@ def _run(args: argparse.Namespace, cfg) -> int:
         from mission.policies import load_policy
         policy = load_policy(args.latency_policy, cfg, seed=args.seed)
         t0 = time.monotonic()
-        _, n, lats, phs, extra = mavlink_episode(cfg, args.seed, None, args.instance, args.overrides,
+        # a real VLP-16 sends a packet every 1.33 ms; the simulator sends what fired since its last batch
+        # (autopilot.lidar_send_period_s), and latency counts from a batch's last packet, so a long batch
+        # adds its own decoding to the figure: this flight batches once per physics step (15 packets)
+        period = [f"autopilot.lidar_send_period_s={args.latency_send_period}"] if args.latency_send_period > 0 else []
+        _, n, lats, phs, extra = mavlink_episode(cfg, args.seed, None, args.instance, [*args.overrides, *period],
                                                  policy=policy, steps=args.latency_steps)
-        lat += lats
-        phases += phs
+        lat, phases = lats, phs                           # the figure is this flight's alone
         flight = {"policy": args.latency_policy, "scene_seed": args.seed, "map_points": n,
+                  "lidar_send_period_s": args.latency_send_period or cfg.autopilot.lidar_send_period_s,
                   "wall_s": time.monotonic() - t0, **extra}
         if not args.json:
             print(f"latency flight ({pathlib.Path(args.latency_policy).name}, safety on): {extra['steps']} steps, {n} map points, "
@@ -223,10 +230,13 @@ def main(argv: list[str] | None = None, prog: str = "aerolidar bench fly") -> in
     parser.add_argument("--steps", type=int, default=8)
     parser.add_argument("--seed", type=int, default=0, help="scene seed of the first episode")
     parser.add_argument("--latency-steps", type=int, default=100,
-                        help="steps of the extra latency flight (0: none); its samples join the episodes'")
+                        help="steps of the extra latency flight (0: none, the episodes' samples are the figure)")
     parser.add_argument("--latency-policy", default="greedy",
                         help="policy of the latency flight: greedy (no collision in the evaluation, so the flight "
                              "lasts), random, or a policy file such as policy/pretrained/default.json")
+    parser.add_argument("--latency-send-period", type=float, default=0.02,
+                        help="the latency flight's simulator sends LIDAR packets every this many sim s (0: the "
+                             "config's autopilot.lidar_send_period_s) (default: 0.02, every physics step)")
     parser.add_argument("--quick", action="store_true", help="1 episode of 4 steps and a 10-step latency flight")
     parser.add_argument("--instance", type=int, default=77)
     parser.add_argument("--json", action="store_true", help="print one JSON object")
