@@ -1,7 +1,9 @@
 """``aerolidar sim`` as a real subprocess on loopback, started and stopped by a test.
 
 Each test file owns a range of ``--instance`` numbers (ports + i), so files never share ports:
-signing 40-49, sitl protocol 60-73, fly 71-79, mavlink clients 80-81, doctor 84-86, companion 93.
+signing 40-49, sitl protocol 60-73, fly 71-79, mavlink clients 80-81, doctor 84-86, bench fly 13,
+autopilot wire 15-16, companion 17 (11-19 are clear of the others' ports: instance i listens on
+14580 + i and streams to 14540 + i, so i and i ± 40 collide; 10 would stream to the GCS port 14550).
 """
 from __future__ import annotations
 
