@@ -16,16 +16,6 @@ import threading
 import numpy as np
 
 
-def euler_to_matrix(roll_rad: float, pitch_rad: float, yaw_rad: float) -> np.ndarray:
-    """(3, 3) body FRD → NED rotation of MAVLink's ATTITUDE angles: Rz(yaw)·Ry(pitch)·Rx(roll)."""
-    cr, sr = np.cos(roll_rad), np.sin(roll_rad)
-    cp, sp = np.cos(pitch_rad), np.sin(pitch_rad)
-    cy, sy = np.cos(yaw_rad), np.sin(yaw_rad)
-    return np.array([[cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
-                     [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
-                     [-sp, cp * sr, cp * cr]], dtype=np.float64)
-
-
 def euler_to_quat(rpy_rad: np.ndarray) -> np.ndarray:
     """(K, 4) unit quaternions (x, y, z, w) of (K, 3) roll, pitch, yaw: q = q_z(yaw)·q_y(pitch)·q_x(roll)."""
     half = 0.5 * np.asarray(rpy_rad, dtype=np.float64).reshape(-1, 3)

@@ -5,8 +5,8 @@ import numpy as np
 import pytest
 
 from mission.config import LidarConfig
-from mission.lidar_models import beam_directions, mount_transform
-from mission.pose_buffer import NoPoseError, PoseBuffer, _quat_to_matrix, euler_to_matrix, euler_to_quat
+from mission.lidar_models import beam_directions, mount_transform, rotation_rpy
+from mission.pose_buffer import NoPoseError, PoseBuffer, _quat_to_matrix, euler_to_quat
 from mission.registration import LidarClock, register
 
 V = np.array([5.0, 1.0, -0.5])          # m/s NED
@@ -15,7 +15,7 @@ YAW0, YAW_RATE, ROLL, PITCH = 0.3, 0.8, 0.05, -0.04
 
 
 def true_pose(t):
-    return P0 + V * t, euler_to_matrix(ROLL, PITCH, YAW0 + YAW_RATE * t)
+    return P0 + V * t, rotation_rpy(ROLL, PITCH, YAW0 + YAW_RATE * t)
 
 
 def fill(buf: PoseBuffer, t0=-0.5, t1=1.0, hz=50.0):
@@ -61,7 +61,7 @@ def test_euler_and_quaternions_equal_scipy():
     Rotation = pytest.importorskip("scipy.spatial.transform").Rotation
     rpy = _random_attitudes(np.random.default_rng(5), 2000)
     ref = Rotation.from_euler("ZYX", rpy[:, ::-1])
-    np.testing.assert_allclose(np.stack([euler_to_matrix(*a) for a in rpy]), ref.as_matrix(), rtol=0, atol=2e-15)
+    np.testing.assert_allclose(np.stack([rotation_rpy(*a) for a in rpy]), ref.as_matrix(), rtol=0, atol=2e-15)
     q = euler_to_quat(rpy)
     np.testing.assert_allclose(q, ref.as_quat(), rtol=0, atol=1e-15)      # same sign convention too
     np.testing.assert_allclose(np.linalg.norm(q, axis=1), 1.0, rtol=0, atol=1e-15)
