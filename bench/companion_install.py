@@ -23,7 +23,8 @@ alternative), each pinned to one core.
    first autopilot HEARTBEAT (the ``.tlog`` stamp; target ≤ 3 s), median.
 
 Prints a table and the runtime it recommends: the smallest install whose p99 meets the 2 ms target.
-Only the standard library is imported here; the inner steps run in the venv (``--inner``).
+Only the standard library is imported here (the start-up runs borrow ``sim.demo.Simulator`` of the
+development install); the inner steps run in the venv (``--inner``).
 """
 from __future__ import annotations
 
@@ -177,38 +178,28 @@ def _inner_heartbeat(tlog: str, started: float) -> dict:
 
 def _startup(venv: pathlib.Path, work: pathlib.Path, runs: int) -> dict:
     """``aerolidar fly`` of the venv, started ``runs`` times against one ``aerolidar sim`` of this
-    checkout (speed-up 4): seconds from the process start to the first autopilot HEARTBEAT (its .tlog
-    stamp). Each run flies one step with the bundled policy, lands and exits."""
+    checkout (speed-up 4, run as ``aerolidar demo`` runs it): seconds from the process start to the first
+    autopilot HEARTBEAT (its .tlog stamp). Each run flies one step with the bundled policy, lands and exits."""
+    from sim.demo import Simulator           # the dev install's simulator (the venv has none): outer run only
     i = STARTUP_INSTANCE
-    sim = subprocess.Popen([sys.executable, str(ROOT / "aerolidar.py"), "sim", "--instance", str(i), "--speedup", "4",
-                            *[a for f in FAST for a in ("--set", f)]],
-                           stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=ROOT,
-                           env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    sim_args = argparse.Namespace(instance=i, speedup=4, personality="px4", config=None, overrides=FAST, seed=None)
+    policy = str(venv_policy(venv))
     times, codes = [], []
-    try:
-        deadline = time.monotonic() + 90
-        for line in sim.stdout:                      # wait for the simulator's 'ready' line
-            if line.strip() == "ready" or time.monotonic() > deadline:
-                break
+    with Simulator(sim_args, work) as sim:
+        sim.wait_ready(90)
         for k in range(runs):
             out = work / f"startup-{k}"
             started = time.time()
             r = subprocess.run([str(venv / "bin" / "aerolidar"), "fly", "--connect", f"udpin:127.0.0.1:{14540 + i}",
                                 "--lidar", f"udp:127.0.0.1:{2368 + i}", "--steps", "1", "--out", str(out),
                                 "--config", str(ROOT / "configs" / "default.yaml"),
-                                "--policy", str(venv_policy(venv)), *[a for f in FAST for a in ("--set", f)]],
+                                "--policy", policy, *[a for f in FAST for a in ("--set", f)]],
                                capture_output=True, text=True, timeout=240, cwd=work)
             codes.append(r.returncode)
             tlog = out / "telemetry.tlog"
             t = _inner(venv, "heartbeat", str(tlog), repr(started))["s"] if tlog.exists() else None
             if t is not None:
                 times.append(t)
-    finally:
-        sim.terminate()
-        try:
-            sim.wait(20)
-        except subprocess.TimeoutExpired:
-            sim.kill()
     times.sort()
     return {"runs": runs, "exit_codes": codes, "first_heartbeat_s": times,
             "median_s": times[len(times) // 2] if times else None, "load_avg_1min": os.getloadavg()[0]}
