@@ -32,6 +32,7 @@ BENCHES: dict[str, tuple[str, str, str]] = {
     "policy": ("bench.policy", "train", "decision latency, gradient steps/s, env steps/s"),
     "explorer": ("bench.explorer", "sim", "explorer decision p50/p99 on one core (network, grids), exported file size"),
     "train": ("bench.train", "train", "Ape-X: actor overhead, learner gradient steps/s, --workers 0/1/2 end to end"),
+    "lidar": ("bench.lidar", "sim", "simulated LIDAR scan cost (raycast excluded), Velodyne packet encode/decode/assembly"),
     "scenes": ("bench.scenes", "sim", "scene build times, rays/s of both backends, sweep and clearance cost"),
     "companion": ("bench.companion", "", "companion install size, ONNX vs TorchScript decision latency, fly start-up"),
     "faults": ("bench.faults", "sim", "seeded fault/attack campaign: fuzzing, replays, loss, lost LAND, fake LIDAR, kill -9"),

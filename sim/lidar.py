@@ -417,7 +417,7 @@ def _returns(hit_r, normals, dirs, orig, noise, keep_u, dropout, r_min, r_max, r
     return rng, inten, pts
 
 
-class _TableCaster:
+class TableCaster:
     """A stand-in world for timing the LIDAR alone: every ray hits at 20 m, normal up (no raycast cost)."""
 
     def cast(self, origins, directions, max_range_m, backend="embree"):
@@ -426,38 +426,3 @@ class _TableCaster:
             self._n, self._r = n, np.full(n, 20.0, np.float32)
             self._nrm = np.tile(np.array([[0.0, 0.0, -1.0]], np.float32), (n, 1))
         return self._r, self._nrm
-
-
-def overhead_benchmark(cfg: LidarConfig, repeats: int = 50) -> dict:
-    """Median milliseconds per scan spent outside the raycast, for a vehicle at rest and for one moving
-    (a per-ray (N, 3, 3) attitude, the worst case; and sampled per firing sequence). Prints nothing."""
-    import time
-    sim = LidarSim(cfg, _TableCaster(), seed=0)
-    n = sim.pattern.points_per_rotation
-
-    def moving(t):
-        t = np.asarray(t)
-        c, s = np.cos(0.1 * t), np.sin(0.1 * t)
-        R = np.zeros((len(t), 3, 3))
-        R[:, 0, 0], R[:, 0, 1], R[:, 1, 0], R[:, 1, 1], R[:, 2, 2] = c, -s, s, c, 1.0
-        return np.stack([5.0 * t, 0.0 * t, -20.0 + 0.0 * t], axis=1), R
-
-    out = {"model": cfg.model, "points_per_scan": n}
-    cases = {"static_ms": (static_pose([0.0, 0.0, -20.0]), "ray"), "moving_per_ray_ms": (moving, "ray"),
-             "moving_per_sequence_ms": (moving, "sequence")}
-    for name, (pose, samples) in cases.items():
-        sim.scan(pose, 0.0, samples)                      # compile / warm up
-        ts = []
-        for k in range(repeats):
-            t0 = time.perf_counter()
-            sim.scan(pose, 0.1 * k, samples)
-            ts.append(time.perf_counter() - t0)
-        out[name] = round(1e3 * float(np.median(ts)), 3)
-    return out
-
-
-if __name__ == "__main__":   # python -m sim.lidar: the LIDAR's own cost per scan (raycast excluded)
-    import json
-    for c in (LidarConfig(model="vlp16", azimuth_resolution_deg=0.576), LidarConfig(model="vlp16"),
-              LidarConfig(model="vlp16", azimuth_resolution_deg=0.576, range_noise_m=0.02, dropout=0.1)):
-        print(json.dumps({**overhead_benchmark(c), "noise": c.range_noise_m > 0}))

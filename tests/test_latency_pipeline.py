@@ -25,9 +25,9 @@ DELTA_M = 0.2
 
 
 def _packets(n_rotations: int) -> list[bytes]:
-    from sim.lidar import LidarSim, _TableCaster, static_pose
+    from sim.lidar import LidarSim, TableCaster, static_pose
     from sim.velodyne_tx import PacketEncoder
-    sim = LidarSim(LidarConfig(), _TableCaster(), seed=0)
+    sim = LidarSim(LidarConfig(), TableCaster(), seed=0)
     enc = PacketEncoder(sim.pattern)
     return [p.data for k in range(n_rotations) for p in enc.feed(sim.scan(static_pose([0.0, 0.0, -20.0]), 0.1 * k))]
 

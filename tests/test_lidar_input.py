@@ -177,10 +177,10 @@ def test_loss_jitter_and_reordering_still_give_scans(sitl_link):
 def test_returns_below_the_ground_and_beyond_range_are_dropped():
     """The driver's ground (set at takeoff), on a loopback stream of a sensor 2 m up whose every ray hits
     at 20 m (so every downward beam would end under the ground)."""
-    from sim.lidar import LidarSim, _TableCaster, static_pose
+    from sim.lidar import LidarSim, TableCaster, static_pose
     from sim.velodyne_tx import PacketEncoder
     lidar_cfg = LidarConfig(max_range_m=100.0)
-    sim = LidarSim(lidar_cfg, _TableCaster(), seed=0)
+    sim = LidarSim(lidar_cfg, TableCaster(), seed=0)
     enc = PacketEncoder(sim.pattern)
     packets = [p.data for k in range(3) for p in enc.feed(sim.scan(static_pose([0.0, 0.0, -2.0]), 0.1 * k))]
     poses = PoseBuffer()
@@ -253,9 +253,9 @@ def test_fly_with_fake_lidar_packets_maps_clean_and_says_degraded(tmp_path, simu
 def test_every_invalid_datagram_is_counted_by_reason():
     """Garbage of every kind between valid packets, while nobody waits for a scan (the campaign's driver
     counted 3,026 of 6,503): each one is counted once, under its reason."""
-    from sim.lidar import LidarSim, _TableCaster, static_pose
+    from sim.lidar import LidarSim, TableCaster, static_pose
     from sim.velodyne_tx import PacketEncoder
-    sim = LidarSim(LidarConfig(), _TableCaster(), seed=0)
+    sim = LidarSim(LidarConfig(), TableCaster(), seed=0)
     enc = PacketEncoder(sim.pattern)
     good = [p.data for k in range(4) for p in enc.feed(sim.scan(static_pose([0.0, 0.0, -20.0]), 0.1 * k))]
     rng = np.random.default_rng(7)

@@ -7,25 +7,10 @@ import pytest
 from mission.config import LidarConfig
 from mission.lidar.models import beam_directions, beam_origins, mount_transform
 from sim.lidar import LidarError, LidarSim, constant_velocity_pose, static_pose
-from sim.scene import Scene, boxes_to_mesh
 from sim.vehicle import rotation_body_to_ned
 from sim.world import World
 
-ROOM_LO = np.array([-20.0, -15.0, -12.0])     # inner faces of the room, NED
-ROOM_HI = np.array([20.0, 25.0, 8.0])
-SENSOR = np.array([1.0, 2.0, 0.5])
-
-
-def room_scene(lo=ROOM_LO, hi=ROOM_HI, wall=1.0) -> Scene:
-    """Six 1 m slabs whose inner faces are the planes north/east/down = lo and hi."""
-    a, b = lo - wall, hi + wall
-    slabs = [((a[0], a[1], a[2]), (lo[0], b[1], b[2])), ((hi[0], a[1], a[2]), (b[0], b[1], b[2])),
-             ((lo[0], a[1], a[2]), (hi[0], lo[1], b[2])), ((lo[0], hi[1], a[2]), (hi[0], b[1], b[2])),
-             ((lo[0], lo[1], a[2]), (hi[0], hi[1], lo[2])), ((lo[0], lo[1], hi[2]), (hi[0], hi[1], b[2]))]
-    boxes = np.array(slabs, dtype=float)
-    v, t, tb = boxes_to_mesh(boxes, np.ones(len(boxes), bool))
-    return Scene(v, t, "room", labels=tb, parts=[f"slab {i}" for i in range(6)], boxes=boxes,
-                 box_labels=np.arange(6, dtype=np.int32), tri_box=tb)
+from room import ROOM_HI, ROOM_LO, SENSOR, room_scene
 
 
 @pytest.fixture(scope="module")

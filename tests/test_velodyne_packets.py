@@ -12,7 +12,7 @@ from mission.lidar.velodyne import (PACKET_SIZE, PacketError, PacketPoints, Rota
 from sim.lidar import LidarSim, static_pose
 from sim.velodyne_tx import EncodeError, PacketEncoder, encode_packets
 from sim.world import World
-from test_lidar_sim import SENSOR, room_scene
+from room import SENSOR, room_scene
 
 VD_MODEL = {"vlp16": vd.Model.VLP16, "vlp32c": vd.Model.VLP32C}
 UNIT_M = {"vlp16": 0.002, "vlp32c": 0.004}
@@ -247,3 +247,14 @@ def test_packet_bytes_are_the_documented_record_layout(room, model):
     from dataclasses import replace
     other = replace(scan, channel=scan.channel.astype(np.int64), range_m=scan.range_m.astype(np.float64))
     assert encode_packets(other, pat, return_mode="last") == packets
+
+
+def test_bench_lidar_times_every_scan_case_and_both_packet_models():
+    """``aerolidar bench lidar``: one figure per case, on the real pattern sizes (VLP-16 at 0.2°: 75 packets
+    of 24 firings per rotation; VLP-32C: 150)."""
+    from bench.lidar import SCAN_CASES, measure
+    fig = measure(repeats=1)
+    assert set(fig["scan"]) == set(SCAN_CASES)
+    assert fig["scan"]["default"]["points_per_scan"] == 28800 and fig["scan"]["paper-like"]["points_per_scan"] == 10000
+    assert [fig["packets"][m]["packets_per_rotation"] for m in ("vlp16", "vlp32c")] == [75, 150]
+    assert all(v > 0 for row in fig["scan"].values() for k, v in row.items() if k.endswith("_ms"))

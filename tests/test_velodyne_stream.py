@@ -11,7 +11,7 @@ from sim.lidar import LidarSim, static_pose
 from sim.vehicle import Vehicle
 from sim.velodyne_tx import VelodyneStreamer, encode_packets, make_streamer
 from sim.world import World
-from test_lidar_sim import SENSOR, room_scene
+from room import SENSOR, room_scene
 
 
 @pytest.fixture(scope="module")
