@@ -300,21 +300,14 @@ def test_signed_fly_cli_arms_and_the_key_never_leaks(world, key_file, tmp_path, 
 
 def test_sim_cli_signs_with_a_key_file_and_never_prints_it(key_file, sim_instance):
     import signal
-    import subprocess
-    import sys
+
+    from sim.launcher import SimProcess
     instance = sim_instance
-    proc = subprocess.Popen([sys.executable, "-m", "aerolidar", "sim", "--instance", str(instance), "--no-lidar",
-                             "--speedup", "5", "--duration", "60", "--signing-key", str(key_file),
-                             "--set", f"autopilot.gcs_port={14700 + instance}"],
-                            cwd=pathlib.Path(__file__).resolve().parent.parent,
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    lines: list[str] = []
-    try:
-        while not lines or lines[-1].strip() != "ready":
-            line = proc.stdout.readline()
-            assert line, f"aerolidar sim exited: {lines}"
-            lines.append(line)
-        link = MavLink(f"udpin:127.0.0.1:{14540 + instance}", signing_key=KEY, require_signing=True)
+    sim = SimProcess(instance, 5, args=["--no-lidar", "--duration", "60", "--signing-key", str(key_file),
+                                        "--set", f"autopilot.gcs_port={14700 + instance}"])
+    with sim:
+        sim.wait_ready(90)
+        link = MavLink(sim.api_address, signing_key=KEY, require_signing=True)
         intruder = _raw_client(instance)
         try:
             link.wait_heartbeat(10.0)
@@ -324,11 +317,9 @@ def test_sim_cli_signs_with_a_key_file_and_never_prints_it(key_file, sim_instanc
         finally:
             intruder.close()
             link.close()
-    finally:
-        proc.send_signal(signal.SIGTERM)
-        rest, _ = proc.communicate(timeout=20)
-    text = "".join(lines) + rest
-    assert proc.returncode == 0, text
+        status = sim.stop(signal.SIGTERM, 20)
+    text = "\n".join(sim.lines)
+    assert status == 0, text
     assert "MAVLink signing on (key file" in text and "stopped after" in text
     assert KEY.hex() not in text and KEY.hex().upper() not in text
 
