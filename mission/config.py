@@ -351,6 +351,11 @@ class ApexConfig:
     address: str = spec("", "Ray cluster to join: '' starts a local Ray, 'auto' or HOST:PORT joins a running one")
     epsilon: float = spec(0.4, "base ε of the actors' ladder ε_i = ε^(1 + alpha·i/(N−1))", gt=0, le=1)
     epsilon_alpha: float = spec(7.0, "exponent spread of the ε ladder", ge=0)
+    envs_per_actor: int = spec(
+        1,
+        "envs each actor steps in turn (one batched forward pass); the ladder spans workers × envs_per_actor rungs",
+        ge=1,
+    )
     batch_steps: int = spec(50, "env steps an actor collects before sending its batch of transitions", ge=1)
     batches_in_flight: int = spec(2, "batches queued per actor, so it never waits for the learner", ge=1)
     publish_every_grad_steps: int = spec(

@@ -30,6 +30,16 @@ def epsilon_ladder(n: int, epsilon: float = 0.4, alpha: float = 7.0) -> list[flo
     return [float(epsilon ** (1.0 + alpha * i / (n - 1))) for i in range(n)]
 
 
+def actor_rungs(workers: int, envs_per_actor: int, epsilon: float = 0.4, alpha: float = 7.0) -> list[list[float]]:
+    """The ladder over all ``workers × envs_per_actor`` envs, dealt out round-robin: actor i steps the envs of
+    rungs i, i + N, i + 2N, … so every actor holds explorers and exploiters, and losing one actor loses
+    no end of the ladder. (Ape-X's ladder needs many envs; on a few cores they live in a few actors.)"""
+    if envs_per_actor < 1:
+        raise ValueError(f"an actor needs at least one env, got envs_per_actor={envs_per_actor}")
+    ladder = epsilon_ladder(workers * envs_per_actor, epsilon, alpha)
+    return [ladder[i::workers] for i in range(workers)]
+
+
 @dataclass
 class Experience:
     """One actor batch. ``transitions`` (K n-step transitions) and ``priority`` (K,) |δ|; ``episodes``: one
@@ -68,23 +78,37 @@ def pack(items: list[tuple], grids: bool = False) -> Transitions:
 
 class Actor:
     """One actor. ``config``: a :meth:`mission.config.Config.to_dict`; ``seed``: entropy of its RNG (scene
-    seeds below ``train.eval_seed_start``, exploration); ``epsilon``: its rung of :func:`epsilon_ladder`."""
+    seeds below ``train.eval_seed_start``, exploration); ``epsilon``: its rung of :func:`epsilon_ladder`, or
+    one rung per env it steps (a list: see :func:`actor_rungs`). Its envs take turns, one step each, with
+    one batched forward pass for all of them."""
 
-    def __init__(self, config: dict, index: int, epsilon: float, seed: list[int]):
+    def __init__(self, config: dict, index: int, epsilon: float | list[float], seed: list[int]):
         torch.set_num_threads(1)
         from sim.env import LidarMappingEnv
         self.cfg = build_config(config, source="apex learner")
-        self.index, self.epsilon = int(index), float(epsilon)
+        self.index = int(index)
+        self.epsilons = [float(e) for e in (epsilon if isinstance(epsilon, (list, tuple)) else [epsilon])]
+        if not self.epsilons:
+            raise ValueError("an actor needs at least one ε (one env)")
         tc, ax = self.cfg.train, self.cfg.apex
         self.spec = spec_from_config(self.cfg)
         self.inputs = tuple(getattr(self.spec, "input_names", ("matrices", "position")))
         self.net = getattr(networks, "make_network", QNetwork)(self.spec).eval()
-        self.env = LidarMappingEnv(self.cfg, scene_pool_size=ax.scene_pool_size,
-                                   scene_pool_refresh_episodes=ax.scene_pool_refresh_episodes)
+        self.envs = [LidarMappingEnv(self.cfg, scene_pool_size=ax.scene_pool_size,
+                                     scene_pool_refresh_episodes=ax.scene_pool_refresh_episodes)
+                     for _ in self.epsilons]
         self.rng = np.random.default_rng(np.random.SeedSequence([int(s) for s in seed]))
-        self.window = NStepAccumulator(tc.n_step, tc.gamma)
+        self.windows = [NStepAccumulator(tc.n_step, tc.gamma) for _ in self.epsilons]
         self.weights_version = -1
-        self._new_episode()
+        self.obs: list[dict] = [{} for _ in self.epsilons]
+        self.episodes: list[dict] = [{} for _ in self.epsilons]
+        for j in range(len(self.envs)):
+            self._new_episode(j)
+
+    @property
+    def epsilon(self) -> float:
+        """The first env's ε (an actor of one env has just this one)."""
+        return self.epsilons[0]
 
     def set_weights(self, state: dict, version: int) -> None:
         """Load the learner's published weights ({name: array}) as version ``version``."""
@@ -92,28 +116,32 @@ class Actor:
         self.weights_version = int(version)
 
     def collect(self, steps: int) -> Experience:
-        """Step the env ``steps`` times (ε-greedy); return the completed n-step transitions and episodes."""
+        """Take ``steps`` env steps in all (the envs in turn, ε-greedily); return the completed n-step
+        transitions and the episodes that ended (each with its env's ``epsilon`` and ``env`` index)."""
         t0, c0 = time.perf_counter(), time.process_time()
         done_items: list[tuple] = []
         episodes: list[dict] = []
-        for k in range(int(steps)):
-            a = self._act(self.obs)
-            next_obs, reward, terminated, truncated, info = self.env.step(a)
-            done_items += self.window.push(self.obs, a, float(reward), next_obs, terminated, truncated)
-            ep = self.episode
-            ep["return"] += float(reward)
-            ep["length"] += 1
-            ep["new_points"] += int(info.get("new_points", 0))
-            if terminated or truncated:
-                episodes.append({**ep, "batch_step": k + 1, "total_points": int(info.get("total_points", 0)),
-                                 "coverage": float(info.get("coverage", float("nan"))),
-                                 "collision": bool(info.get("collision", False))})
-                self._new_episode()
-            else:
-                self.obs = next_obs
+        taken, n_envs = 0, len(self.envs)
+        while taken < int(steps):
+            active = list(range(min(n_envs, int(steps) - taken)))
+            for j, a in zip(active, self._act([self.obs[j] for j in active], [self.epsilons[j] for j in active])):
+                taken += 1
+                next_obs, reward, terminated, truncated, info = self.envs[j].step(a)
+                done_items += self.windows[j].push(self.obs[j], a, float(reward), next_obs, terminated, truncated)
+                ep = self.episodes[j]
+                ep["return"] += float(reward)
+                ep["length"] += 1
+                ep["new_points"] += int(info.get("new_points", 0))
+                if terminated or truncated:
+                    episodes.append({**ep, "batch_step": taken, "total_points": int(info.get("total_points", 0)),
+                                     "coverage": float(info.get("coverage", float("nan"))),
+                                     "collision": bool(info.get("collision", False))})
+                    self._new_episode(j)
+                else:
+                    self.obs[j] = next_obs
         transitions = pack(done_items, grids="grids" in self.inputs)
         priority = self.priorities(transitions)
-        return Experience(self.index, transitions, priority, episodes, int(steps),
+        return Experience(self.index, transitions, priority, episodes, taken,
                           time.perf_counter() - t0, time.process_time() - c0, self.weights_version)
 
     def priorities(self, t: Transitions) -> np.ndarray:
@@ -130,17 +158,25 @@ class Actor:
         return td.abs().numpy().astype(np.float64)
 
     def close(self) -> None:
-        self.env.close()
+        for env in self.envs:
+            env.close()
 
-    def _act(self, obs: dict) -> int:
-        if self.rng.random() < self.epsilon:
-            return int(self.rng.integers(self.spec.n_actions))
-        with torch.inference_mode():
-            q = self.net(*(torch.as_tensor(obs[k], dtype=torch.float32)[None] for k in self.inputs))
-        return int(q.argmax(dim=1).item())
+    def _act(self, observations: list[dict], epsilons: list[float]) -> list[int]:
+        """ε-greedy actions for these observations: one forward pass for those that act greedily."""
+        explore = [self.rng.random() < e for e in epsilons]
+        actions = [int(self.rng.integers(self.spec.n_actions)) if x else -1 for x in explore]
+        greedy = [i for i, x in enumerate(explore) if not x]
+        if greedy:
+            with torch.inference_mode():
+                q = self.net(*(torch.as_tensor(np.stack([observations[i][k] for i in greedy]), dtype=torch.float32)
+                               for k in self.inputs))
+            for i, a in zip(greedy, q.argmax(dim=1).tolist()):
+                actions[i] = int(a)
+        return actions
 
-    def _new_episode(self) -> None:
+    def _new_episode(self, j: int) -> None:
         seed = int(self.rng.integers(0, self.cfg.train.eval_seed_start))   # never a held-out evaluation seed
-        self.obs, _ = self.env.reset(seed=seed)
-        self.window.reset()
-        self.episode = {"seed": seed, "return": 0.0, "length": 0, "new_points": 0}
+        self.obs[j], _ = self.envs[j].reset(seed=seed)
+        self.windows[j].reset()
+        self.episodes[j] = {"seed": seed, "return": 0.0, "length": 0, "new_points": 0,
+                            "epsilon": self.epsilons[j], "env": j}

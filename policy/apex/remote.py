@@ -50,7 +50,7 @@ class RayActor(Actor):
     """:class:`policy.apex.actor.Actor` as a Ray actor; every incarnation (Ray restarts it after a crash)
     mixes its start time and pid into its seed, so a restarted actor does not replay the same scenes."""
 
-    def __init__(self, config: dict, index: int, epsilon: float, seed: list[int], fresh_seed: bool = True):
+    def __init__(self, config: dict, index: int, epsilon: float | list[float], seed: list[int], fresh_seed: bool = True):
         ctx = ray.get_runtime_context()
         if fresh_seed:                                    # a restarted actor draws new scenes
             seed = list(seed) + [time.time_ns() % 2 ** 32, os.getpid()]
@@ -72,9 +72,9 @@ class RayActor(Actor):
 
 class Fleet:
     """The actors of one training session and their queued ``run`` calls (``actors.csv`` logs where each
-    incarnation runs: actor, epsilon, node, pid, time)."""
+    incarnation runs: actor, its envs' ε, node, pid, time). ``epsilons``: one list of rungs per actor."""
 
-    def __init__(self, config: dict, epsilons: list[float], seed: list[int], run_dir: pathlib.Path, *,
+    def __init__(self, config: dict, epsilons: list[list[float]], seed: list[int], run_dir: pathlib.Path, *,
                  max_restarts: int, actor_cpus: float, batch_steps: int, in_flight: int,
                  replace_after_s: float = 120.0):
         self.config, self.epsilons, self.seed = config, list(epsilons), list(seed)
@@ -139,7 +139,7 @@ class Fleet:
                 self.down_since[i] = None
                 if self.where.get(i) != exp.where:
                     self.where[i] = exp.where
-                    self._csv.writerow([f"{time.time():.3f}", i, f"{self.epsilons[i]:.6g}",
+                    self._csv.writerow([f"{time.time():.3f}", i, " ".join(f"{e:.6g}" for e in self.epsilons[i]),
                                         exp.where.get("node", ""), exp.where.get("pid", "")])
                     self._log.flush()
                 out.append(exp)

@@ -105,8 +105,9 @@ class ApexLearner:
         ready = c.step >= self.tc.learning_starts and len(self.learner.buffer) > 0
         return ready and not (cap > 0 and c.grad_steps >= cap * c.step)
 
-    def ingest(self, exp, epsilons: list[float]) -> None:
-        """One actor batch into the replay (with its priorities); its finished episodes into the logs."""
+    def ingest(self, exp) -> None:
+        """One actor batch into the replay (with its priorities); its finished episodes into the logs
+        (episodes.csv ``env``: actor × ``envs_per_actor`` + the actor's env, with that env's ε)."""
         c = self.c
         self.learner.buffer.extend(exp.transitions, exp.priority if self.tc.prioritized else None)
         c.batches += 1
@@ -114,7 +115,8 @@ class ApexLearner:
         for ep in exp.episodes:
             c.episode += 1
             c.episodes_since_target += 1
-            self.log.episode(c.step + ep["batch_step"], c.episode, exp.actor, ep, ep, epsilons[exp.actor])
+            env = exp.actor * self.ax.envs_per_actor + ep["env"]
+            self.log.episode(c.step + ep["batch_step"], c.episode, env, ep, ep, ep["epsilon"])
         c.step += exp.steps
         if not self.tc.target_update_every_steps and c.episodes_since_target >= self.tc.target_update_every_episodes:
             self.learner.sync_target()
@@ -218,7 +220,7 @@ def train_distributed(cfg: Config, run_dir: pathlib.Path, *, resume: bool = Fals
     seconds of this session, or once ``stop_event`` (a ``threading.Event``) is set; then writes the
     checkpoint, the policy and summary.json. Ctrl-C writes the checkpoint and re-raises."""
     from policy.apex import ray_environment
-    from policy.apex.actor import epsilon_ladder
+    from policy.apex.actor import actor_rungs
     ray_environment(cfg.apex.address)               # effective if nothing imported ray yet
     from policy.apex.remote import Fleet, connect, disconnect
     from policy.files import save_policy
@@ -230,7 +232,7 @@ def train_distributed(cfg: Config, run_dir: pathlib.Path, *, resume: bool = Fals
     me = ApexLearner(cfg, run_dir, resume)
     c = me.c
     end = tc.total_steps if stop_after_steps is None else min(tc.total_steps, stop_after_steps)
-    epsilons = epsilon_ladder(ax.workers, ax.epsilon, ax.epsilon_alpha)
+    epsilons = actor_rungs(ax.workers, ax.envs_per_actor, ax.epsilon, ax.epsilon_alpha)   # per actor, per env
     info = connect(ax.address, ax.workers, ax.actor_cpus)
     fleet = Fleet(cfg.to_dict(), epsilons, [tc.seed, c.generation], me.run_dir, max_restarts=ax.actor_max_restarts,
                   actor_cpus=ax.actor_cpus, batch_steps=ax.batch_steps, in_flight=ax.batches_in_flight)
@@ -243,7 +245,7 @@ def train_distributed(cfg: Config, run_dir: pathlib.Path, *, resume: bool = Fals
         raise
     bar = _Progress(progress, tc.total_steps, c.step)
     bar.write(f"Ape-X: {ready} of {ax.workers} actors ready on {info['nodes']} Ray node(s) ({info['cpus']:.0f} CPUs) at "
-              f"{info['address']}; ε {', '.join(f'{e:.3g}' for e in epsilons)}")
+              f"{info['address']}; ε {' | '.join(', '.join(f'{e:.3g}' for e in rungs) for rungs in epsilons)}")
     lost0, replaced0 = c.lost_batches, c.actors_replaced
     session_t0, wall0 = time.perf_counter(), c.wall_time
     interrupted = False
@@ -254,7 +256,7 @@ def train_distributed(cfg: Config, run_dir: pathlib.Path, *, resume: bool = Fals
             # ---- ingest every ready batch (wait only while the learner cannot learn) ---------------------
             learn = me.can_learn()
             for exp in fleet.poll(0.0 if learn else 0.05, c.published, me.box):
-                me.ingest(exp, epsilons)
+                me.ingest(exp)
                 last_batch = time.perf_counter()
             if time.perf_counter() - last_batch > STALL_S:
                 raise RuntimeError(f"no actor batch for {STALL_S:.0f} s ({fleet.lost_calls} calls lost); "
