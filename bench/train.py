@@ -12,6 +12,12 @@
    train.csv's windows after learning has started (Ray and actor start-up excluded). Targets: workers 2
    vs 0 ≥ 1.8× env steps/s and ≥ 2× gradient steps/s; workers 2 ≥ 200 env and ≥ 150 gradient steps/s.
 
+4. **Why, in numbers** (what bounds the targets on this machine): the learner's floating-point operations
+   per gradient step (``torch.utils.flop_counter``), this core's sgemm peak (a 512² matmul, one thread) and
+   the gradient steps/s they allow at 100 % of that peak; and the CPU seconds one env step costs in an
+   actor and one gradient step in the learner, hence the cores that 200 env steps/s and 150 gradient
+   steps/s together need (``cores_needed_for_e2e_targets``; this machine has ``cpus``).
+
 Medians throughout; ratios come from this one run. On a shared machine the load average is printed with
 the figures: read them with it.
 """
@@ -86,10 +92,23 @@ def learner_rate(cfg, repeats: int = 7, inner: int = 20) -> dict:
                                       rng.normal(size=k).astype(np.float32), np.full(k, 0.9, np.float32)),
                           rng.random(k))
     t = median_time(lambda: learner.update(0.5), repeats=repeats, inner=inner, warmup=5, thread=True)
+    from torch.utils.flop_counter import FlopCounterMode
+    with FlopCounterMode(display=False) as flops:
+        learner.update(0.5)
+    peak = sgemm_peak_flops()
     return {"learner_batch_size": cfg.train.batch_size,
             "learner_parameters": sum(p.numel() for p in learner.q_net.parameters()),
             "learner_gradient_steps_per_cpu_s": 1.0 / t.cpu_s, "learner_gradient_steps_per_wall_s": 1.0 / t.wall_s,
-            "learner_target_met": 1.0 / t.cpu_s >= 300}
+            "learner_target_met": 1.0 / t.cpu_s >= 300,
+            "learner_mflop_per_step": flops.get_total_flops() / 1e6, "sgemm_peak_gflop_s": peak / 1e9,
+            "learner_steps_per_s_at_sgemm_peak": peak / flops.get_total_flops(),
+            "learner_fraction_of_peak": flops.get_total_flops() / t.cpu_s / peak}
+
+
+def sgemm_peak_flops(n: int = 512, repeats: int = 5) -> float:
+    """FLOP/s of one thread on a 512×512 float32 matmul: what this core's BLAS reaches at its best."""
+    a, b = torch.randn(n, n), torch.randn(n, n)
+    return 2.0 * n ** 3 / median_time(lambda: a @ b, repeats=repeats, inner=10, warmup=2, thread=True).cpu_s
 
 
 def _window_rates(train_csv: pathlib.Path) -> tuple[float, float]:
@@ -137,6 +156,9 @@ def bench(config: str | None, steps: int, overhead_batches: int, skip_e2e: bool)
         out["workers2_vs_0_gradient"] = w2["gradient_steps_per_s"] / w0["gradient_steps_per_s"]
         out["end_to_end_target_met"] = bool(out["workers2_vs_0_env"] >= 1.8 and out["workers2_vs_0_gradient"] >= 2.0
                                             and w2["env_steps_per_s"] >= 200 and w2["gradient_steps_per_s"] >= 150)
+    # the CPU that 200 env steps/s and 150 gradient steps/s together take, at the measured costs per step
+    out["cores_needed_for_e2e_targets"] = (200.0 / out["actor_env_steps_per_cpu_s_in_ray_actor"]
+                                           + 150.0 / out["learner_gradient_steps_per_cpu_s"])
     out["load_average_end"] = _loadavg()
     return out
 
