@@ -149,13 +149,14 @@ def markdown_table(summary: dict, baseline: str | None = "random", long: int = 3
 
     ``summary`` maps a row label (a policy, or ``policy (mavlink)``) to :func:`summarize`'s metrics;
     the ×-random ratio of a MAVLink row is taken against ``random (mavlink)`` when that row exists.
-    ``long``: the horizon multiple K that the ``coverage_3t`` column was flown to (its header says KT).
+    ``long``: the horizon multiple K that the ``coverage_3t`` column was flown to (its header says KT; at
+    K = 1 it would repeat "coverage at T" and is left out).
     """
     cols = [("reward", "episode reward", "{:.2f}"), ("new_points", "new points", "{:.0f}"),
             ("coverage", "coverage at T", "{:.3f}"), ("coverage_3t", f"coverage at {long}T", "{:.3f}"),
             ("collision", "collision rate", "{:.2f}"), ("path_length_m", "path length (m)", "{:.0f}"),
             ("stuck_fraction", "stuck steps", "{:.3f}")]
-    cols = [c for c in cols if all(c[0] in s for s in summary.values())]
+    cols = [c for c in cols if all(c[0] in s for s in summary.values()) and not (c[0] == "coverage_3t" and long <= 1)]
     head = ["policy"] + [c[1] for c in cols]
     has_base = baseline in summary
     if has_base:

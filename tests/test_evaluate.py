@@ -123,6 +123,9 @@ def test_table_reports_ratio_to_random():
         return [EpisodeStats(name, s, r + s, 10, 0.1, 0, 5.0, 3) for s in range(3)]
     t = markdown_table(summarize({"random": mk("random", 1.0), "dqn": mk("dqn", 5.0)}))
     assert "| dqn | 6.00" in t and "3.00×" in t
+    assert "coverage at 3T" in t and t.count("coverage at") == 2
+    once = markdown_table(summarize({"random": mk("random", 1.0)}), long=1)      # flown to T only: no second column
+    assert "coverage at T" in once and "coverage at 1T" not in once and once.count("coverage at") == 1
 
 
 def test_make_policy_names():
