@@ -206,6 +206,10 @@ fly:  # The onboard controller (``aerolidar fly``).
   arrive_tolerance_m: 0.2  # a step's target counts as reached within this distance
   arrive_speed_m_s: 0.3  # ... and with the speed below this
   arrive_tilt_deg: 1.5  # ... and roll and pitch below this (scan level, as the env does)
+  arrive_hover_window_s: 2.0  # ... or hovering near it this long (every sample within the arrive_hover_* limits; a real autopilot's looser hold, e.g. PX4 SIH; 0 = at rest only)
+  arrive_hover_m: 1.0  # hovering near: within this distance of the target
+  arrive_hover_speed_m_s: 1.0  # hovering near: speed below this
+  arrive_hover_tilt_deg: 6.0  # hovering near: roll and pitch below this
   settle_s: 0.0  # extra hover after arriving, before the scan (keep equal to env.settle_s for fidelity)
   lidar_silence_s: 2.0  # no LIDAR packet for this long: hold, then land
   scan_timeout_s: 2.0  # a full rotation must arrive within this long after arriving

@@ -507,6 +507,15 @@ class FlyConfig:
     arrive_tolerance_m: float = spec(0.2, "a step's target counts as reached within this distance", gt=0)
     arrive_speed_m_s: float = spec(0.3, "... and with the speed below this", gt=0)
     arrive_tilt_deg: float = spec(1.5, "... and roll and pitch below this (scan level, as the env does)", gt=0)
+    arrive_hover_window_s: float = spec(
+        2.0,
+        "... or hovering near it this long (every sample within the arrive_hover_* limits; a real autopilot's looser "
+        "hold, e.g. PX4 SIH; 0 = at rest only)",
+        ge=0,
+    )
+    arrive_hover_m: float = spec(1.0, "hovering near: within this distance of the target", gt=0)
+    arrive_hover_speed_m_s: float = spec(1.0, "hovering near: speed below this", gt=0)
+    arrive_hover_tilt_deg: float = spec(6.0, "hovering near: roll and pitch below this", gt=0)
     settle_s: float = spec(0.0, "extra hover after arriving, before the scan (keep equal to env.settle_s for fidelity)", ge=0)
     lidar_silence_s: float = spec(2.0, "no LIDAR packet for this long: hold, then land", gt=0)
     scan_timeout_s: float = spec(2.0, "a full rotation must arrive within this long after arriving", gt=0)

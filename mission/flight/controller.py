@@ -50,6 +50,7 @@ from mission.mavlink.client import CommandRejected, LinkError, LinkTimeout, MavL
 from mission.perception import Observer, PointMap, points_within, step_reward
 from mission.decision.interface import DecisionContext, Policy
 from mission.lidar.registration import register
+from mission.flight import arrival
 from mission.flight.runlog import PointBatch, RunLog
 from mission.flight.safety import SafetyDecision, SafetyLayer
 
@@ -334,11 +335,14 @@ class MissionController:
     def _fly_to(self, target: np.ndarray) -> bool:
         f = self.fly
         try:
-            tilt = np.radians(f.arrive_tilt_deg)
-            self._wait(lambda: np.linalg.norm(self.position() - target) < f.arrive_tolerance_m
-                       and np.linalg.norm(self.link.velocity_ned) < f.arrive_speed_m_s
-                       and np.all(np.abs(self.link.poses.latest()[3][:2]) < tilt),
-                       f.move_timeout_s, "arrival")
+            at_rest = (f.arrive_tolerance_m, f.arrive_speed_m_s, np.radians(f.arrive_tilt_deg))
+            hover = (f.arrive_hover_window_s, f.arrive_hover_m, f.arrive_hover_speed_m_s, np.radians(f.arrive_hover_tilt_deg))
+
+            def arrived() -> bool:
+                _, pos, vel, rpy = self.link.poses.latest()
+                return (arrival.at_rest_on(target, pos, vel, rpy, *at_rest)
+                        or arrival.hovering_near(target, self.link.poses, *hover))
+            self._wait(arrived, f.move_timeout_s, "arrival")
             return True
         except LinkTimeout:
             self.log(f"target N{target[0]:.1f} E{target[1]:.1f} D{target[2]:.1f} not reached in "

@@ -93,6 +93,16 @@ class PoseBuffer:
                 raise NoPoseError("no LOCAL_POSITION_NED and ATTITUDE received yet")
             return self._pt[-1], self._pos[-1].copy(), self._vel[-1].copy(), self._att[-1].copy()
 
+    def recent(self, seconds: float) -> tuple[np.ndarray, ...]:
+        """The samples of the last ``seconds`` before the newest one: ``(position times (P,), positions
+        (P, 3) NED, velocities (P, 3) NED, attitude times (A,), rpy (A, 3))``."""
+        with self._lock:
+            lo = bisect.bisect_left(self._pt, self._pt[-1] - seconds) if self._pt else 0
+            la = bisect.bisect_left(self._at, self._at[-1] - seconds) if self._at else 0
+            return (np.array(self._pt[lo:]), np.array(self._pos[lo:]).reshape(-1, 3),
+                    np.array(self._vel[lo:]).reshape(-1, 3), np.array(self._at[la:]),
+                    np.array(self._att[la:]).reshape(-1, 3))
+
     def position_at(self, times_s: np.ndarray) -> np.ndarray:
         """(N, 3) NED position at each of the (N,) times."""
         t = np.asarray(times_s, dtype=np.float64).reshape(-1)
