@@ -19,7 +19,11 @@ listen on its GCS stream (``udpin:127.0.0.1:14550``) or any other MAVLink port i
 * ``clock``: ``gps`` (µs past the UTC hour; UTC from the autopilot's SYSTEM_TIME ``time_unix_usec``
   once it has GPS time, from the host clock before), ``sensor`` (free-running: counts from the
   sensor's power-up, ``sensor_uptime_s`` when the stand-in starts, and wraps each hour) or ``sim``
-  (the simulator's convention: boot time mod 1 h).
+  (the simulator's convention: boot time mod 1 h). A GPS-synced sensor's stamps never jump: UTC − boot
+  is estimated as the least of the last 10 SYSTEM_TIME values (``time_boot_ms`` is truncated, so the
+  least is nearest the truth), and the offset applied to the stamps slews toward it at most
+  ``MAX_SLEW`` (2 %) -- PX4 v1.18's SIH SITL at speed 1 runs its boot clock 0.6 % slow of UTC, and
+  stepping the offset by each second's 6 ms broke the stamps' continuity with the spin.
 * The head spins on the autopilot's clock (``time_boot_ms`` of the telemetry, least-delayed samples, at
   the measured rate), so a SITL at ``--speedup 3`` gets three rotations per wall rotation, as its own
   sensors would. Packets flow from the first telemetry message on; before the first
@@ -51,8 +55,21 @@ from sim.velodyne_tx import SENSOR_CLOCKS, LidarStream, SensorClock
 
 STANDIN_SYSTEM, STANDIN_COMPONENT = 201, 158          # a peripheral: not the GCS (255), the companion (245) nor an autopilot
 _STREAMS = {"ATTITUDE": 30, "LOCAL_POSITION_NED": 32, "SYSTEM_TIME": 2}
+MAX_SLEW = 0.02              # the stamps' offset from the boot clock moves at most 20 ms per second (no jumps)
 CATCH_UP_ROTATIONS = 30      # a real sensor never stops firing: after a stall of this thread (a loaded host)
                              # every sequence is still cast and sent, up to 3 s of sensor time
+
+
+def slewed_offset(applied: Optional[tuple[float, float]], target_s: float, boot_s: float) -> tuple[float, float]:
+    """``(offset s, boot s)``: the stamps' offset ``applied`` = (offset, boot time it was set at) moved toward
+    ``target_s`` by at most MAX_SLEW × the boot time since, at boot time ``boot_s``. Nothing applied yet, or
+    a jump of over 1 s (a new UTC source, a reboot), takes the target; the boot-time estimate stepping back a
+    little moves nothing."""
+    if applied is None or abs(target_s - applied[0]) > 1.0 or boot_s < applied[1] - 1.0:
+        return target_s, boot_s
+    offset, at = applied
+    step = MAX_SLEW * max(0.0, boot_s - at)
+    return offset + min(max(target_s - offset, -step), step), max(at, boot_s)
 
 
 class GroundCaster:
@@ -110,7 +127,7 @@ class StandInVelodyne:
         self._utc_minus_boot: Optional[float] = None
         self._utc_seen: list[float] = []
         self.utc_source = ""
-        self._host_offset: Optional[float] = None
+        self._applied: Optional[tuple[float, float]] = None    # (offset s, boot time s it was applied at)
         self._boot_at_start: Optional[float] = None
         self._seen: set[str] = set()
         self.telemetry = 0
@@ -179,9 +196,7 @@ class StandInVelodyne:
             if kind == "SYSTEM_TIME":
                 if msg.time_unix_usec > 0:                # time_boot_ms is truncated: UTC − boot ≥ the truth
                     self._utc_seen = [*self._utc_seen[-9:], msg.time_unix_usec * 1e-6 - t]
-                    u = min(self._utc_seen)
-                    if self._utc_minus_boot is None or abs(u - self._utc_minus_boot) > 0.005:
-                        self._utc_minus_boot = u         # steady: a GPS-synced sensor's stamps do not jitter
+                    self._utc_minus_boot = min(self._utc_seen)     # the target the stamps' offset slews to
                 continue
             self._samples.append((arrival, t))
             del self._samples[:-256]
@@ -214,12 +229,12 @@ class StandInVelodyne:
             return SensorClock("sensor", round(self.sensor_uptime_s - self._boot_at_start, 6))
         if self._utc_minus_boot is not None:
             self.utc_source = "SYSTEM_TIME"
-            return SensorClock("gps", round(self._utc_minus_boot, 6))
-        self.utc_source = "host clock"                   # refreshed only when it moved (a steady stamp clock)
-        host = time.time() - boot_now
-        if self._host_offset is None or abs(host - self._host_offset) > 0.005:
-            self._host_offset = round(host, 6)
-        return SensorClock("gps", self._host_offset)
+            target = self._utc_minus_boot
+        else:
+            self.utc_source = "host clock"
+            target = time.time() - boot_now
+        self._applied = slewed_offset(self._applied, target, boot_now)
+        return SensorClock("gps", round(self._applied[0], 6))
 
     def _tx(self) -> None:
         while not self._stop.wait(0.002):

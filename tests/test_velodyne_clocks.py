@@ -100,3 +100,22 @@ def test_stand_in_velodyne_follows_the_autopilots_clock(sim_instance, kind):
     assert abs(np.median(lag)) < 0.1
     if kind == "gps":
         assert source == "SYSTEM_TIME"
+
+
+def test_the_stand_ins_gps_offset_slews_and_never_jumps():
+    """PX4 SIH SITL's boot clock runs 0.6 % slow of UTC (UTC − boot grows 6 ms/s): the stand-in's stamps
+    follow by slewing at most MAX_SLEW of the boot time elapsed, so a GPS-synced stamp never jumps; a change
+    of over 1 s (a new UTC source) is taken at once, and a boot estimate stepping back moves nothing."""
+    from sim.velodyne_standin import MAX_SLEW, slewed_offset
+    applied = slewed_offset(None, 100.0, 5.0)
+    assert applied == (100.0, 5.0)
+    offsets = [applied[0]]
+    for k in range(1, 4001):                                  # 8 s of 2 ms ticks; the target drifts 6 ms/s
+        boot = 5.0 + 0.002 * k
+        applied = slewed_offset(applied, 100.0 + 0.006 * (boot - 5.0) + (0.05 if k > 500 else 0.0), boot)
+        offsets.append(applied[0])
+    steps = np.diff(offsets)
+    assert np.all(np.abs(steps) <= MAX_SLEW * 0.002 + 1e-12)            # ≤ 40 µs per 2 ms tick: continuous
+    assert offsets[-1] == pytest.approx(100.0 + 0.006 * 8.0 + 0.05, abs=1e-9)   # caught up with a 50 ms step
+    assert slewed_offset(applied, applied[0] + 0.01, applied[1] - 0.5) == (applied[0], applied[1])   # back: still
+    assert slewed_offset(applied, applied[0] + 2.0, applied[1] + 0.002)[0] == applied[0] + 2.0       # a new source
