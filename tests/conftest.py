@@ -82,9 +82,9 @@ class InstanceAllocator:
         self.lock_dir.mkdir(parents=True, exist_ok=True)
         self._held: dict[int, int] = {}                   # instance -> open lock file descriptor
 
-    def claim(self) -> int:
-        """The first free instance of the pool, held until :meth:`release` (or the process ends)."""
-        for i in INSTANCE_POOL:
+    def claim(self, among=INSTANCE_POOL) -> int:
+        """The first free instance of the pool (or of ``among``, part of it), held until :meth:`release`."""
+        for i in among:
             if i in self._held:
                 continue
             fd = os.open(self.lock_dir / f"{i}.lock", os.O_CREAT | os.O_RDWR, 0o666)
@@ -120,6 +120,15 @@ def instances() -> InstanceAllocator:
 @pytest.fixture
 def sim_instance(instances):
     i = instances.claim()
+    yield i
+    instances.release(i)
+
+
+@pytest.fixture
+def px4_sitl_instance(instances):
+    """An instance in 11-19, for a real PX4 SITL run as instance (this − 10): PX4 sends instance i's API link
+    to 14540 + i only for i ≤ 9, and ports 14541-14549, 14571-14579, 18571-18579 are no allocated instance's."""
+    i = instances.claim(range(11, 20))
     yield i
     instances.release(i)
 

@@ -1,5 +1,5 @@
 """``aerolidar fly`` against the real ArduCopter SITL (``$AEROLIDAR_PEERS/ardupilot``, default ``../shared/peers``
-beside the checkout) from a cold boot.
+beside the checkout) from a cold boot, and against the real PX4 SITL (``$AEROLIDAR_PEERS/px4``, SIH physics).
 
 The autopilot is started fresh for each flight (stored parameters wiped, no setting changed by hand) at
 speedup 3: its EKF uses GPS only ~41 s of autopilot time after boot (~14 s wall), it streams only on request
@@ -9,7 +9,10 @@ stamped as a real sensor on a drone does: GPS-synced (µs past the UTC hour) or 
 power-up). The controller finds out which (``lidar.time_source: auto``), waits for what the autopilot
 says it lacks, arms in GUIDED, takes off, flies its steps, lands and disarms: exit 0.
 
-Skipped where the ArduCopter binary is absent. Ports: the allocator's instance i (MAVLink to 14540+i, the
+PX4 (speedup 1: SIH runs its boot clock 0.63 % slow of its UTC, and holds a setpoint 0.2-0.8 m loosely)
+must complete without a LIDAR packet refused and without a step waiting out ``fly.move_timeout_s``.
+
+Each is skipped where its binary is absent. Ports: the allocator's instance i (MAVLink to 14540+i, the
 stand-in's link to 18570+i, LIDAR 2368+i) and SITL ``-I i`` for its internal ports.
 """
 from __future__ import annotations
@@ -26,10 +29,11 @@ from mission.cli import fly as cli_fly
 
 # the real autopilots' builds, where this machine has them (each with a run-sitl script)
 PEERS = pathlib.Path(os.environ.get("AEROLIDAR_PEERS") or pathlib.Path(__file__).resolve().parents[2] / "shared" / "peers")
-ARDUPILOT = PEERS / "ardupilot"
-pytestmark = [pytest.mark.slow,
-              pytest.mark.skipif(not (ARDUPILOT / "arducopter").exists(),
-                                 reason=f"no real ArduCopter SITL in {ARDUPILOT}")]
+ARDUPILOT, PX4 = PEERS / "ardupilot", PEERS / "px4"
+pytestmark = pytest.mark.slow
+needs_arducopter = pytest.mark.skipif(not (ARDUPILOT / "arducopter").exists(),
+                                      reason=f"no real ArduCopter SITL in {ARDUPILOT}")
+needs_px4 = pytest.mark.skipif(not (PX4 / "bin" / "px4").exists(), reason=f"no real PX4 SITL in {PX4}")
 
 
 def _start_arducopter(instance: int, speedup: float, workdir) -> int:
@@ -39,6 +43,7 @@ def _start_arducopter(instance: int, speedup: float, workdir) -> int:
     return int(out.stdout.split()[-1])
 
 
+@needs_arducopter
 @pytest.mark.parametrize("clock", ["gps", "sensor"])
 def test_fly_a_cold_arducopter_with_a_real_velodyne_clock(clock, sim_instance, tmp_path, capfd):
     from sim.velodyne_standin import StandInVelodyne
@@ -59,4 +64,28 @@ def test_fly_a_cold_arducopter_with_a_real_velodyne_clock(clock, sim_instance, t
     assert s["lidar"]["clock"]["kind"] == clock, s["lidar"]["clock"]
     # it waited for what the autopilot said it lacked, and said so
     assert "waiting for" in log and "EKF position estimate" in log and "autopilot ready" in log, log[:3000]
+    assert "landed and disarmed" in log
+
+
+@needs_px4
+def test_fly_px4_sitl_with_a_gps_synced_velodyne(px4_sitl_instance, tmp_path, capfd):
+    """PX4 v1.18 SITL (SIH) at speed 1, the stand-in on its GCS stream (PX4 sends it to 14550): every step
+    reached (its looser hold counts after 2 s near the target), every LIDAR packet admitted, landed: exit 0."""
+    from sim.velodyne_standin import StandInVelodyne
+    i, out = px4_sitl_instance - 10, tmp_path / "run"        # PX4's own instance: 1-9 (see the fixture)
+    started = subprocess.run([str(PX4 / "run-sitl"), str(i), "1"], env={**os.environ, "PX4_WORKDIR": str(tmp_path / "px4")},
+                             capture_output=True, text=True, check=True, timeout=30)
+    pid = int(started.stdout.split()[-1])
+    try:
+        with StandInVelodyne("udpin:127.0.0.1:14550", to=("127.0.0.1", 2368 + i), clock="gps"):
+            code = cli_fly.main(["--connect", f"udpin:127.0.0.1:{14540 + i}", "--lidar", f"udp:127.0.0.1:{2368 + i}",
+                                 "--out", str(out), "--steps", "3", "--policy", "greedy"])
+    finally:
+        os.kill(pid, signal.SIGTERM)
+    log = capfd.readouterr().err
+    assert code == 0, log[-3000:]
+    s = json.loads((out / "summary.json").read_text())
+    assert s["status"] == "completed" and s["steps"] == 3 and s["autopilot"] == "px4", (s.get("degraded"), s)
+    assert s["collisions"] == 0 and s["points"] > 1000
+    assert "rejected" not in log and "not reached in" not in log, log[-3000:]
     assert "landed and disarmed" in log
