@@ -140,7 +140,7 @@ apex:  # Distributed training (``aerolidar train --workers N``): Ape-X (Horgan e
   address: ''  # Ray cluster to join: '' starts a local Ray, 'auto' or HOST:PORT joins a running one
   epsilon: 0.4  # base ε of the actors' ladder ε_i = ε^(1 + alpha·i/(N−1))
   epsilon_alpha: 7.0  # exponent spread of the ε ladder
-  envs_per_actor: 1  # envs each actor steps in turn (one batched forward pass); the ladder spans workers × envs_per_actor rungs
+  envs_per_actor: 4  # envs each actor steps in turn (one batched forward pass); the ladder spans workers × envs_per_actor rungs (a 2-actor machine gets 8, not 0.4 and 0.0007)
   batch_steps: 50  # env steps an actor collects before sending its batch of transitions
   batches_in_flight: 2  # batches queued per actor, so it never waits for the learner
   publish_every_grad_steps: 50  # the learner publishes its weights (object store) every this many gradient steps

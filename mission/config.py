@@ -352,8 +352,9 @@ class ApexConfig:
     epsilon: float = spec(0.4, "base ε of the actors' ladder ε_i = ε^(1 + alpha·i/(N−1))", gt=0, le=1)
     epsilon_alpha: float = spec(7.0, "exponent spread of the ε ladder", ge=0)
     envs_per_actor: int = spec(
-        1,
-        "envs each actor steps in turn (one batched forward pass); the ladder spans workers × envs_per_actor rungs",
+        4,
+        "envs each actor steps in turn (one batched forward pass); the ladder spans workers × envs_per_actor rungs "
+        "(a 2-actor machine gets 8, not 0.4 and 0.0007)",
         ge=1,
     )
     batch_steps: int = spec(50, "env steps an actor collects before sending its batch of transitions", ge=1)

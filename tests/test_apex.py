@@ -81,8 +81,9 @@ def test_local_run_with_two_actors_learns_the_tiny_config(tmp_path, tiny_config)
     assert summary["trainer"] == "apex" and summary["workers"] == 2
     assert summary["steps"] >= 400 and summary["gradient_steps"] > 20 and summary["weights_published"] >= 1
     episodes = _rows(run / "episodes.csv")
-    assert {e["env"] for e in episodes} == {"0", "1"}                       # both actors contributed
-    assert {e["epsilon"] for e in episodes} == {"0.4000", "0.0007"}         # the ε ladder of 2: 0.4, 0.4^8
+    assert {e["env"] for e in episodes} >= {"0", "4"}                       # both actors contributed (4 envs each)
+    ladder = {f"{0.4 ** (1 + i):.4f}" for i in range(8)}                   # 2 × 4 envs: 0.4^1 … 0.4^8
+    assert {e["epsilon"] for e in episodes} <= ladder and "0.4000" in {e["epsilon"] for e in episodes}
     assert all(0 <= int(e["seed"]) < cfg.train.eval_seed_start for e in episodes)
     assert _rows(run / "train.csv") and any(p.name.startswith("events.out") for p in (run / "tb").iterdir())
     # trained: the greedy policy it wrote flies the tiny scenes better than random moves (same 12 seeds)
