@@ -34,5 +34,8 @@ def test_an_actor_of_two_envs_steps_both_each_with_its_own_epsilon(tmp_path, tin
         greedy = q.argmax(dim=1).numpy() == exp.transitions.action
         assert greedy.sum() >= T                                           # the ε = 0 env's T moves at least
         assert exp.priority.shape == (2 * T,) and np.isfinite(exp.priority).all()
+        for _ in range(3):                                                 # odd batches: the envs still take turns
+            actor.collect(3)
+        assert [ep["length"] for ep in actor.episodes] == [5, 4]                # 9 steps since: 5 to env 0, 4 to env 1
     finally:
         actor.close()

@@ -100,6 +100,7 @@ class Actor:
         self.rng = np.random.default_rng(np.random.SeedSequence([int(s) for s in seed]))
         self.windows = [NStepAccumulator(tc.n_step, tc.gamma) for _ in self.epsilons]
         self.weights_version = -1
+        self._turn = 0                                                   # the env whose step comes next
         self.obs: list[dict] = [{} for _ in self.epsilons]
         self.episodes: list[dict] = [{} for _ in self.epsilons]
         for j in range(len(self.envs)):
@@ -123,7 +124,8 @@ class Actor:
         episodes: list[dict] = []
         taken, n_envs = 0, len(self.envs)
         while taken < int(steps):
-            active = list(range(min(n_envs, int(steps) - taken)))
+            active = [(self._turn + k) % n_envs for k in range(min(n_envs, int(steps) - taken))]
+            self._turn = (self._turn + len(active)) % n_envs            # a short round goes on where it stopped
             for j, a in zip(active, self._act([self.obs[j] for j in active], [self.epsilons[j] for j in active])):
                 taken += 1
                 next_obs, reward, terminated, truncated, info = self.envs[j].step(a)
