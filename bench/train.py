@@ -169,7 +169,7 @@ def main(argv: list[str] | None = None, prog: str = "aerolidar bench train") -> 
     ap = argparse.ArgumentParser(prog=prog, description=__doc__.splitlines()[0])
     ap.add_argument("--config", default=None, help="config (default: the strong preset)")
     ap.add_argument("--steps", type=int, default=1500, help="env steps of each end-to-end run (3 runs)")
-    ap.add_argument("--overhead-batches", type=int, default=7, help="50-step batches timed per side of the overhead")
+    ap.add_argument("--overhead-batches", type=int, default=11, help="50-step batches timed per side of the overhead")
     ap.add_argument("--no-e2e", action="store_true", help="skip the three end-to-end trainings")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
