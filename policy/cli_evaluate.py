@@ -60,6 +60,15 @@ def main(argv: list[str] | None = None, prog: str = "aerolidar evaluate") -> int
     return run_cli(parser, argv, _run)
 
 
+def _flyable(policy: str, stem: pathlib.Path) -> str:
+    """What ``aerolidar fly --policy`` takes for ``policy``: a baseline's name or an exported network as it
+    is; a saved ``.pt`` (a training run's) exported to ``stem``.json/.onnx/.ts first."""
+    if policy in BASELINES or pathlib.Path(policy).suffix != ".pt":
+        return policy
+    from policy.files import export_policy
+    return str(export_policy(policy, stem)["json"])
+
+
 def _label_dir(item: str) -> tuple[str, pathlib.Path]:
     label, sep, path = item.partition("=")
     if not sep:
@@ -116,6 +125,10 @@ def _run(args, cfg) -> int:
     for label, pol in policies.items():
         pol.name = label
     out = new_run_folder("evaluate", args.out, cfg)
+    fly_names = {}
+    if args.mavlink or args.mavlink_only:            # before any episode: the controller flies exported networks
+        fly_names = {label: _flyable(n, out / "policies" / label)
+                     for label, n in zip(policies, names + [str(d / "policy.pt") for d in runs.values()])}
     seeds = ev.eval_seeds(cfg, args.episodes)
     env = _env(ecfg)
     results: dict[str, list] = {}
@@ -128,7 +141,6 @@ def _run(args, cfg) -> int:
         if args.mavlink or args.mavlink_only:
             from policy.evaluate_mavlink import fly_episodes
             n_fly = len(seeds) if args.mavlink_episodes is None else min(args.mavlink_episodes, len(seeds))
-            fly_names = {label: n for label, n in zip(policies, names + [str(d / "policy.pt") for d in runs.values()])}
             for label, spec in fly_names.items():
                 results[f"{label} (mavlink)"] = fly_episodes(spec, ecfg, env, seeds[:n_fly], label,
                                                              steps=args.mavlink_steps or t_steps,

@@ -135,3 +135,21 @@ def test_make_policy_names():
     from mission.decision.runtimes import PolicyLoadError
     with pytest.raises(PolicyLoadError):
         make_policy("/nonexistent/policy.pt", cfg)
+
+
+def test_mavlink_flights_of_a_training_run_fly_its_policy_exported(tiny, tmp_path):
+    """``evaluate --mavlink --run DIR``: the controller flies exported networks only, so DIR/policy.pt is
+    exported (ONNX + TorchScript + spec) before any episode, and ``fly``'s loader takes the result."""
+    from mission.decision.runtimes import load_policy
+    from policy.cli_evaluate import _flyable
+    from policy.files import save_policy
+    from policy.networks import make_network, spec_from_config
+    _, cfg = tiny
+    (tmp_path / "run").mkdir()
+    save_policy(tmp_path / "run" / "policy", make_network(spec_from_config(cfg)), cfg)
+    pt = tmp_path / "run" / "policy.pt"
+    assert _flyable("greedy", tmp_path / "x") == "greedy"                       # baselines fly by name
+    flown = _flyable(str(pt), tmp_path / "policies" / "run")
+    assert flown.endswith("run.json") and (tmp_path / "policies" / "run.onnx").is_file()
+    assert load_policy(flown, cfg).act({"matrices": np.zeros((2, cfg.perception.n_rows, cfg.perception.m_cols),
+                                                                np.float32), "position": np.zeros(3, np.float32)}) in range(7)
