@@ -13,8 +13,8 @@ double DQN, dueling heads, prioritised replay, target updates and β annealing a
 A checkpoint (atomic, every ``train.checkpoint_every_steps`` env steps) holds the networks, Adam, the
 ``apex.checkpoint_replay`` most recent transitions with their priorities (a bounded part of the replay)
 and the counters. Episodes in progress are not kept: a resumed run's actors start new ones, with seeds
-of a new generation. Writes episodes.csv (``env`` = actor), train.csv, tb/, actors.csv, checkpoint.pt,
-policy.pt + .json, summary.json; no steps.csv.
+of a new generation. Writes episodes.csv (``env`` = actor × envs_per_actor + its env), train.csv, tb/,
+actors.csv, checkpoint.pt, policy.pt + .json, summary.json; no steps.csv.
 """
 from __future__ import annotations
 
