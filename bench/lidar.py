@@ -27,8 +27,9 @@ SCAN_CASES = {"paper-like": LidarConfig(model="vlp16", azimuth_resolution_deg=0.
                                                                   range_noise_m=0.02, dropout=0.1)}
 
 
-def _ms(fn, repeats: int) -> float:
-    return round(1e3 * median_time(fn, repeats, warmup=1).wall_s, 3)
+def _wall_s(fn, repeats: int) -> float:
+    """Median wall seconds of ``fn()`` over ``repeats`` runs after one warm-up."""
+    return median_time(fn, repeats, warmup=1).wall_s
 
 
 def _turning(t):
@@ -48,7 +49,7 @@ def scan_cost(cfg: LidarConfig, repeats: int = 50) -> dict:
              "moving_per_sequence_ms": (_turning, "sequence")}
     out = {"points_per_scan": sim.pattern.points_per_rotation}
     for name, (pose, samples) in cases.items():
-        out[name] = _ms(lambda pose=pose, samples=samples: sim.scan(pose, 0.0, samples), repeats)
+        out[name] = round(1e3 * _wall_s(lambda pose=pose, samples=samples: sim.scan(pose, 0.0, samples), repeats), 3)
     return out
 
 
@@ -70,17 +71,17 @@ def packet_cost(model: str = "vlp16", repeats: int = 20) -> dict:
         for p in stream:
             asm.push(p)
     out = {"model": model, "packets_per_rotation": len(packets),
-           "encode_ms_per_rotation": _ms(lambda: encode_packets(scans[0], sim.pattern), repeats),
-           "decode_us_per_packet": round(1e3 * _ms(lambda: [decode_packet(p, sim.pattern) for p in packets],
-                                                   repeats) / len(packets), 2),
-           "assemble_ms_per_rotation": round(_ms(assemble, max(3, repeats // 4)) / rotations, 3)}
+           "encode_ms_per_rotation": round(1e3 * _wall_s(lambda: encode_packets(scans[0], sim.pattern), repeats), 3),
+           "decode_us_per_packet": round(1e6 * _wall_s(lambda: [decode_packet(p, sim.pattern) for p in packets],
+                                                       repeats) / len(packets), 2),
+           "assemble_ms_per_rotation": round(1e3 * _wall_s(assemble, max(3, repeats // 4)) / rotations, 3)}
     try:
         import velodyne_decoder as vd
     except ImportError:
         return out
     dec = vd.StreamDecoder(vd.Config(model=vd.Model.VLP16 if model == "vlp16" else vd.Model.VLP32C))
     out["velodyne_decoder_us_per_packet"] = round(
-        1e3 * _ms(lambda: [dec.decode(0.0, p) for p in packets], repeats) / len(packets), 2)
+        1e6 * _wall_s(lambda: [dec.decode(0.0, p) for p in packets], repeats) / len(packets), 2)
     return out
 
 

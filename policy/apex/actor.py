@@ -106,11 +106,6 @@ class Actor:
         for j in range(len(self.envs)):
             self._new_episode(j)
 
-    @property
-    def epsilon(self) -> float:
-        """The first env's ε (an actor of one env has just this one)."""
-        return self.epsilons[0]
-
     def set_weights(self, state: dict, version: int) -> None:
         """Load the learner's published weights ({name: array}) as version ``version``."""
         self.net.load_state_dict({k: torch.tensor(np.asarray(v)) for k, v in state.items()})
