@@ -281,6 +281,11 @@ class ExplorerConfig:
         ge=0,
     )
     voxel_m: float = spec(1.0, "edge of the voxels that the novelty reward counts (NED grid, as env.coverage_cell_m)", gt=0)
+    shield: bool = spec(
+        False,
+        "add obs['allowed'] (mission/perception/shield.py): Q-policies take only moves whose corridor the map shows "
+        "free and that stay within the altitude limits, in training and in flight",
+    )
 
     def __post_init__(self) -> None:
         if self.grid_cells % 2 == 0:

@@ -191,13 +191,33 @@ class EnvSlots:
 
 def epsilon_greedy(q_net: QNetwork, observations: list[dict], epsilon: float, rng: np.random.Generator,
                    n_actions: int) -> np.ndarray:
-    """(num_envs,) actions: greedy in Q for all envs in one batch, each replaced by a random one w.p. ε."""
+    """(num_envs,) actions: greedy in Q for all envs in one batch, each replaced by a random one w.p. ε.
+
+    With the move shield (``obs["allowed"]``, :mod:`mission.perception.shield`) both the greedy and the
+    random action are drawn from the allowed moves only."""
     with torch.no_grad():
         inputs = obs_to_tensors({k: np.stack([o[k] for o in observations]) for k in q_net.spec.input_names})
-        greedy = q_net(*inputs).argmax(dim=1).numpy()
+        greedy = shielded_argmax(q_net(*inputs), observations)
     explore = rng.random(len(observations)) < epsilon
-    random_a = rng.integers(0, n_actions, size=len(observations))
+    if "allowed" in observations[0]:
+        random_a = np.array([random_allowed(rng, o["allowed"]) for o in observations])
+    else:
+        random_a = rng.integers(0, n_actions, size=len(observations))
     return np.where(explore, random_a, greedy)
+
+
+def shielded_argmax(q: torch.Tensor, observations: list[dict]) -> np.ndarray:
+    """(B,) argmax of Q (B, A) over the actions each observation's shield allows (all without a shield)."""
+    if "allowed" not in observations[0]:
+        return q.argmax(dim=1).numpy()
+    allowed = torch.as_tensor(np.stack([o["allowed"] for o in observations]) > 0.5)
+    return q.masked_fill(~allowed, float("-inf")).argmax(dim=1).numpy()
+
+
+def random_allowed(rng: np.random.Generator, allowed: np.ndarray) -> int:
+    """A uniformly random action among those ``allowed`` (A,) marks 1."""
+    idx = np.flatnonzero(np.asarray(allowed) > 0.5)
+    return int(idx[rng.integers(len(idx))])
 
 
 def step_envs(envs: EnvSlots, actions: np.ndarray, buffer: ReplayBuffer, c: Counters, log: TrainLog,

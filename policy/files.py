@@ -25,6 +25,7 @@ import torch
 from mission.actions import action_names
 from mission.config import Config
 from mission.decision.runtimes import PolicyLoadError, check_policy_spec
+from mission.perception.shield import shielded_order
 from policy.networks import NetworkSpec, QNetwork, make_network, obs_to_tensors
 
 FORMAT, VERSION = "aerolidar-policy", 1
@@ -239,9 +240,9 @@ class DQNPolicy:
         return q[0] if np.ndim(obs["matrices"]) == 3 else q
 
     def preference(self, obs: dict, context=None) -> list[int]:
-        """Actions best first (what the controller's safety layer picks a safe replacement from)."""
-        q = self.q_values(obs)
-        return [int(a) for a in sorted(range(len(q)), key=lambda a: (-q[a], a))]
+        """Actions best first (what the controller's safety layer picks a safe replacement from): with the
+        move shield (``obs["allowed"]``) the allowed ones first (:func:`mission.perception.shield.shielded_order`)."""
+        return shielded_order(self.q_values(obs), obs.get("allowed"))
 
     def act(self, obs: dict, context=None) -> int:
-        return int(np.argmax(self.q_values(obs)))
+        return self.preference(obs, context)[0]

@@ -155,6 +155,8 @@ class LidarMappingEnv(gym.Env):
         if self.cfg.explorer.enabled:          # the explorer preset's grids (mission/perception/explorer.py)
             self.observation_space["grids"] = spaces.Box(HEIGHT_FLOOR, 1.0, shape=grid_shape(self.cfg.explorer),
                                                          dtype=np.float32)
+        if self.cfg.explorer.shield:           # the moves the shield allows (mission/perception/shield.py)
+            self.observation_space["allowed"] = spaces.Box(0.0, 1.0, shape=(action_count(mdp.planar),), dtype=np.float32)
         self.timings = {k: 0.0 for k in ("physics", "raycast", "insertion", "observation", "coverage")}
         self._scene = self._world = self._lidar = self._coverage_index = None
         self._scene_seed: Optional[int] = None

@@ -28,16 +28,7 @@ import numpy as np
 from mission.actions import action_names, action_vectors
 from mission.config import Config
 from mission.decision.interface import DecisionContext
-
-
-def _blocked(pts: np.ndarray, pos: np.ndarray, vec: np.ndarray, c_step: float, corridor_m: float) -> bool:
-    """Whether a map point lies in the corridor of a move from ``pos`` along unit ``vec`` (NED)."""
-    if len(pts) == 0:
-        return False
-    rel = pts - pos
-    along = rel @ vec
-    lateral = np.linalg.norm(rel - along[:, None] * vec, axis=1)
-    return bool(np.any((along > 0) & (along <= c_step + 2.0) & (lateral <= corridor_m)))
+from mission.perception.shield import corridor_blocked
 
 
 class NextBestViewPolicy:
@@ -112,7 +103,7 @@ class NextBestViewPolicy:
                     alt = -q[2]                                   # above home (down = 0), as the env clips
                     if not up_lo - 1e-6 <= alt <= up_hi + 1e-6:
                         continue
-                    if _blocked(near, p, vec, c_step, self.corridor_m):
+                    if corridor_blocked(near, p, vec, c_step, self.corridor_m):
                         continue
                     k2 = tuple(int(round(x)) for x in np.add(key, vec))
                     if k2 not in index:

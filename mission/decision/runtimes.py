@@ -76,12 +76,6 @@ class GreedyPolicy:
     def reset(self, seed: int | None = None) -> None:
         self.visited = []
 
-    def _blocked(self, pts: np.ndarray, pos: np.ndarray, vec: np.ndarray, c_step: float) -> bool:
-        rel = pts - pos
-        along = rel @ vec
-        lateral = np.linalg.norm(rel - along[:, None] * vec, axis=1)
-        return bool(np.any((along > 0) & (along <= c_step + 2.0) & (lateral <= 2.0)))
-
     def scores(self, obs: dict[str, np.ndarray], context: DecisionContext | None = None) -> np.ndarray:
         """(A,) score of each action (higher is better; blocked moves −inf, hold a low constant)."""
         out = np.full(len(self.vectors), -np.inf)
@@ -89,6 +83,7 @@ class GreedyPolicy:
         rw = self.cfg.reward
         if context is not None:
             from mission.perception import points_within
+            from mission.perception.shield import corridor_blocked
             pos = np.asarray(context.position_ned, dtype=np.float64)
             origin = np.asarray(context.origin_ned, dtype=np.float64)
             c_step = float(context.c_step_m)
@@ -100,7 +95,7 @@ class GreedyPolicy:
             for a, vec in enumerate(self.vectors):
                 if a == self.hold:
                     continue
-                if len(near) and self._blocked(near, pos, vec, c_step):
+                if corridor_blocked(near, pos, vec, c_step):
                     continue
                 target = pos + vec * c_step
                 count = len(points_within(context.map, target, look)) if len(context.map) else 0
@@ -153,8 +148,9 @@ class _QPolicy:
         raise NotImplementedError
 
     def preference(self, obs: dict[str, np.ndarray], context: DecisionContext | None = None) -> list[int]:
-        q = self.q_values(obs)
-        return [int(a) for a in sorted(range(len(q)), key=lambda a: (-q[a], a))]
+        """Actions by Q, best first; with the move shield (``obs["allowed"]``) the allowed ones first."""
+        from mission.perception.shield import shielded_order
+        return shielded_order(self.q_values(obs), obs.get("allowed"))
 
     def act(self, obs: dict[str, np.ndarray], context: DecisionContext | None = None) -> int:
         return self.preference(obs, context)[0]

@@ -5,7 +5,8 @@ V_t and the vehicle's position returns r_t, and :meth:`Observer.observe` returns
 
     {"matrices": (2, n, m) float32,   # [M_d, M_c] of E_t (Eq. 1-4, :func:`observe`)
      "position": (3,) float32,        # vehicle position − origin o, NED metres
-     "grids":    (6, G, G) float32}   # only with ``explorer.enabled`` (:mod:`.explorer`)
+     "grids":    (6, G, G) float32,   # only with ``explorer.enabled`` (:mod:`.explorer`)
+     "allowed":  (A,) float32}        # only with ``explorer.shield``: 1 = a move the shield allows (:mod:`.shield`)
 
 r_t = Eq. 6-8 (:func:`step_reward`) + ``explorer.novelty_reward`` × (voxels V_t occupies for the first
 time). With the explorer off and β = 0 (the ``paper`` and default presets) this is exactly the paper's
@@ -19,6 +20,7 @@ from mission.config import Config
 from mission.perception.explorer import ExplorerState
 from mission.perception.observation import observe
 from mission.perception.reward import step_reward
+from mission.perception.shield import allowed_moves
 
 
 class Observer:
@@ -31,6 +33,9 @@ class Observer:
         self.explorer = ExplorerState(ex, self.origin_ned) if ex.enabled or ex.novelty_reward > 0 else None
         self.new_voxels = 0
         """Voxels first occupied by the last step's points (0 without explorer state)."""
+        self.previous_ned: np.ndarray | None = None
+        """Where the last step started (None before the first step): the move shield's reversal."""
+        self._last_ned: np.ndarray | None = None
 
     def first_scan(self, kept_ned: np.ndarray, position_ned: np.ndarray) -> None:
         """Account for the scan at the start (O_0): it earns no reward."""
@@ -43,6 +48,7 @@ class Observer:
         return float(reward + self.cfg.explorer.novelty_reward * self.new_voxels)
 
     def _account(self, kept_ned: np.ndarray, position_ned: np.ndarray) -> None:
+        self.previous_ned, self._last_ned = self._last_ned, np.asarray(position_ned, np.float64).reshape(3).copy()
         if self.explorer is None:
             return
         self.new_voxels = self.explorer.add_points(kept_ned)
@@ -57,4 +63,8 @@ class Observer:
                "position": (pos - self.origin_ned).astype(np.float32)}
         if self.cfg.explorer.enabled:
             obs["grids"] = self.explorer.grids(pos)
+        if self.cfg.explorer.shield:
+            m = self.cfg.mdp
+            obs["allowed"] = allowed_moves(map_, pos, m.c_step_m, m.planar, m.min_altitude_m, m.max_altitude_m,
+                                           self.previous_ned)
         return obs

@@ -17,6 +17,7 @@ import torch
 
 from mission.config import build_config
 from policy import networks
+from policy.dqn import random_allowed, shielded_argmax
 from policy.networks import QNetwork, spec_from_config
 from policy.replay import NStepAccumulator, Transitions
 
@@ -159,15 +160,18 @@ class Actor:
             env.close()
 
     def _act(self, observations: list[dict], epsilons: list[float]) -> list[int]:
-        """ε-greedy actions for these observations: one forward pass for those that act greedily."""
+        """ε-greedy actions for these observations: one forward pass for those that act greedily (with the
+        move shield, both greedy and random actions are allowed moves)."""
         explore = [self.rng.random() < e for e in epsilons]
-        actions = [int(self.rng.integers(self.spec.n_actions)) if x else -1 for x in explore]
+        shield = "allowed" in observations[0]
+        actions = [(random_allowed(self.rng, o["allowed"]) if shield else int(self.rng.integers(self.spec.n_actions)))
+                   if x else -1 for o, x in zip(observations, explore)]
         greedy = [i for i, x in enumerate(explore) if not x]
         if greedy:
             with torch.inference_mode():
                 q = self.net(*(torch.as_tensor(np.stack([observations[i][k] for i in greedy]), dtype=torch.float32)
                                for k in self.inputs))
-            for i, a in zip(greedy, q.argmax(dim=1).tolist()):
+            for i, a in zip(greedy, shielded_argmax(q, [observations[i] for i in greedy]).tolist()):
                 actions[i] = int(a)
         return actions
 

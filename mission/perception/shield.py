@@ -1,0 +1,92 @@
+"""The move shield: which of the MDP's actions the onboard map says are safe and useful, as ``obs["allowed"]``.
+
+A *shield* (Alshiekh et al., 2018, "Safe Reinforcement Learning via Shielding") restricts a learned
+policy to the actions a simple, checkable rule accepts; the policy learns and flies with it in place.
+Here the rule uses only what the drone has observed (the map O_t and its position), so the env and the
+controller compute the same mask. For each action a with unit NED displacement u_a:
+
+* a move is **blocked** when some map point y lies in its corridor: 0 < (y − x)·u_a ≤ C_step + ``lookahead_m``
+  and ‖(y − x) − ((y − x)·u_a) u_a‖ ≤ ``corridor_m`` (the test the greedy and next-best-view planners use);
+* a **descent** (+D) is blocked unless the map holds some point below the vehicle within ``corridor_m`` of its
+  vertical: a spinning LIDAR has a blind cone straight down (a VLP-16 sees nothing steeper than −15°), so a
+  pole or a roof edge under the vehicle may be missing from the map; descending is safe only into a column
+  the LIDAR has already looked into (from further away) and found free down to beyond the corridor;
+* a move is **clipped** when its target altitude −(x + C_step u_a)_down leaves
+  [``mdp.min_altitude_m``, ``mdp.max_altitude_m``] (the env would clip it to a no-op);
+* a **reversal** (the move back to where the last step started, ``previous_ned``) is allowed only when no
+  other move is: a deterministic policy whose observation repeats would otherwise oscillate between two
+  cells forever, scanning what it has already scanned;
+* *hold* is allowed only when every move is blocked or clipped (a scan from where it already scanned adds
+  nothing).
+
+:func:`allowed_moves` returns (A,) float32, 1 = allowed, in :mod:`mission.actions` order. Units: NED metres
+(altitude above home = −down, home at down 0, as the env and the planners take it).
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from mission.actions import action_names, action_vectors
+from mission.perception.neighbourhood import points_within
+
+LOOKAHEAD_M = 2.0
+CORRIDOR_M = 2.0
+
+
+def corridor_blocked(points_ned: np.ndarray, position_ned: np.ndarray, unit_ned: np.ndarray, c_step_m: float,
+                     corridor_m: float = CORRIDOR_M, lookahead_m: float = LOOKAHEAD_M) -> bool:
+    """Whether a point of ``points_ned`` (K, 3) lies in the corridor of a C_step move along ``unit_ned`` (3,)."""
+    if len(points_ned) == 0:
+        return False
+    rel = np.asarray(points_ned, np.float64) - np.asarray(position_ned, np.float64)
+    along = rel @ unit_ned
+    lateral = np.linalg.norm(rel - along[:, None] * unit_ned, axis=1)
+    return bool(np.any((along > 0) & (along <= c_step_m + lookahead_m) & (lateral <= corridor_m)))
+
+
+def seen_below(map_, position_ned: np.ndarray, corridor_m: float = CORRIDOR_M) -> bool:
+    """Whether the map holds a point below ``position_ned`` (3,) within ``corridor_m`` of its vertical."""
+    if len(map_) == 0:
+        return False
+    pts = map_.points
+    below = pts[:, 2] > position_ned[2]
+    lateral = np.hypot(pts[below, 0] - position_ned[0], pts[below, 1] - position_ned[1])
+    return bool(np.any(lateral <= corridor_m))
+
+
+def allowed_moves(map_, position_ned: np.ndarray, c_step_m: float, planar: bool, min_altitude_m: float,
+                  max_altitude_m: float, previous_ned: np.ndarray | None = None) -> np.ndarray:
+    """(A,) float32: 1 for the actions the shield allows at ``position_ned`` (3,) over the map, the last step
+    having started at ``previous_ned`` (3,) (None: the first decision) (module docstring)."""
+    pos = np.asarray(position_ned, np.float64).reshape(3)
+    names, vectors = action_names(planar), action_vectors(planar)
+    reach = c_step_m + LOOKAHEAD_M + CORRIDOR_M
+    near = points_within(map_, pos, reach) if len(map_) else np.zeros((0, 3))
+    free = np.zeros(len(names), bool)
+    for a, u in enumerate(vectors):
+        if names[a] == "hold":
+            continue
+        altitude = -(pos[2] + c_step_m * u[2])
+        if not min_altitude_m - 1e-6 <= altitude <= max_altitude_m + 1e-6:
+            continue
+        if u[2] > 0 and not seen_below(map_, pos):
+            continue
+        free[a] = not corridor_blocked(near, pos, u, c_step_m)
+    if previous_ned is not None:
+        back = np.linalg.norm(pos + c_step_m * vectors - np.asarray(previous_ned, np.float64), axis=1) < 0.5 * c_step_m
+        if (free & ~back).any():
+            free &= ~back
+    if not free.any():
+        free[names.index("hold")] = True
+    return free.astype(np.float32)
+
+
+def shielded_order(q_values: np.ndarray, allowed: np.ndarray | None) -> list[int]:
+    """Actions best first: the allowed ones by Q (descending, ties: the lower index), then the others by Q.
+
+    The first is the shielded greedy action; the full order is what the controller's safety layer picks a
+    replacement from. ``allowed`` None: every action by Q.
+    """
+    q = np.asarray(q_values, np.float64)
+    ok = np.ones(len(q), bool) if allowed is None else np.asarray(allowed) > 0.5
+    return [int(a) for a in sorted(range(len(q)), key=lambda a: (not ok[a], -q[a], a))]
