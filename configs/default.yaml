@@ -97,6 +97,7 @@ explorer:  # The explorer observation and reward term (mission/perception/explor
   visits_full: 3  # a cell visited this many times reads 1 in the visited channel
   novelty_reward: 0.0  # β: reward per newly occupied voxel (edge voxel_m), added to Eq. 6-8 (0 = the paper's reward)
   voxel_m: 1.0  # edge of the voxels that the novelty reward counts (NED grid, as env.coverage_cell_m)
+  shield: false  # add obs['allowed'] (mission/perception/shield.py): Q-policies take only moves whose corridor the map shows free and that stay within the altitude limits, in training and in flight
 
 train:  # DQN training (``aerolidar train``). The defaults are the paper's Table 1 (the ``paper`` preset).
   preset: paper  # name of the preset these settings came from
@@ -126,6 +127,7 @@ train:  # DQN training (``aerolidar train``). The defaults are the paper's Table
   conv_channels: [16, 32, 32]  # channels of the conv encoder layers over the (2, n, m) matrices
   hidden_units: 256  # units of the MLP after the encoder
   num_threads: 1  # torch CPU threads (1 suits a 2-core machine: the env uses the other)
+  init_policy: ''  # warm start: a saved policy (.pt with its .json) whose weights the online and target networks start from (same network spec); counters, replay and optimiser start fresh ('' = random weights)
   checkpoint_every_steps: 5000  # write a resumable checkpoint every this many env steps (0 = only at the end)
   log_every_steps: 100  # metrics to CSV and TensorBoard every this many env steps
   eval_seed_start: 1000000  # scene seeds ≥ this are held out for evaluation; training draws seeds below it

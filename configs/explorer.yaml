@@ -1,13 +1,16 @@
 # The `explorer` preset: the paper's MDP (same scene, LIDAR, actions, C_step, T as default.yaml) with an
 # observation that remembers where the map is complete -- egocentric top-down grids of the onboard map
 # and the flown path (mission/perception/explorer.py) -- and a novelty term added to Eq. 6-8 (β per
-# voxel occupied for the first time). A policy trained here flies with `--config configs/explorer.yaml`.
+# voxel occupied for the first time) -- and the move shield (mission/perception/shield.py): the Q-network picks among
+# the moves the onboard map shows safe and that do not undo the last step. A policy trained here flies with
+# `--config configs/explorer.yaml`.
 # Double/dueling DQN, 3-step returns, prioritised replay, as the `strong` preset.
 base: default.yaml
 
 explorer:
   enabled: true
   novelty_reward: 0.001
+  shield: true
 
 train:
   preset: explorer

@@ -335,6 +335,11 @@ class TrainConfig:
     conv_channels: tuple[int, ...] = spec((16, 32, 32), "channels of the conv encoder layers over the (2, n, m) matrices")
     hidden_units: int = spec(256, "units of the MLP after the encoder", ge=1)
     num_threads: int = spec(1, "torch CPU threads (1 suits a 2-core machine: the env uses the other)", ge=1)
+    init_policy: str = spec(
+        "",
+        "warm start: a saved policy (.pt with its .json) whose weights the online and target networks start "
+        "from (same network spec); counters, replay and optimiser start fresh ('' = random weights)",
+    )
     checkpoint_every_steps: int = spec(
         5000,
         "write a resumable checkpoint every this many env steps (0 = only at the end)",

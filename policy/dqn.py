@@ -92,11 +92,22 @@ class Learner:
         self.tc = tc
         self.spec = spec or spec_from_config(cfg)
         self.q_net = make_network(self.spec)
+        if tc.init_policy:
+            self._warm_start(tc.init_policy, cfg)
         self.target_net = copy.deepcopy(self.q_net)
         self.optimizer = torch.optim.Adam(self.q_net.parameters(), lr=tc.learning_rate, fused=True)  # one kernel: -0.6 ms/step
         self.buffer = ReplayBuffer(tc.buffer_size, self.spec.n_rows, self.spec.m_cols, n_step=tc.n_step,
                                    gamma=tc.gamma, prioritized=tc.prioritized, alpha=tc.prioritized_alpha,
                                    seed=tc.seed + 2, num_envs=tc.num_envs, grid_shape=self.spec.grid_shape)
+
+    def _warm_start(self, path: str, cfg: Config) -> None:
+        """Load the weights of the saved policy ``path`` (``train.init_policy``) into the online network."""
+        from policy.files import PolicyFileError, load_q_network
+        net, spec = load_q_network(path, cfg)
+        if net.spec != self.spec:
+            raise PolicyFileError(f"train.init_policy {path}: its network {net.spec} differs from this "
+                                  f"config's {self.spec}")
+        self.q_net.load_state_dict(net.state_dict())
 
     def update(self, beta: float) -> dict:
         """One gradient step on a batch of ``train.batch_size`` (IS exponent ``beta``); returns its stats."""

@@ -1,0 +1,171 @@
+"""The move shield (mission/perception/shield.py): its rules on hand-built maps, the corridor test against a
+per-point reference, the env's and controller's ``obs["allowed"]``, and the Q-policies that obey it in
+training (single process and Ape-X actor), evaluation and flight; and ``train.init_policy`` (warm start)."""
+import numpy as np
+import pytest
+import torch
+
+from mission.actions import action_names, action_vectors
+from mission.perception import PointMap
+from mission.perception.shield import allowed_moves, corridor_blocked, seen_below, shielded_order
+
+NAMES = action_names(False)                     # +N +E +D -N -E -D hold
+A = {n: i for i, n in enumerate(NAMES)}
+C = 5.0
+
+
+def _map(points) -> PointMap:
+    m = PointMap(0.2)
+    m.insert(np.asarray(points, np.float64).reshape(-1, 3))
+    return m
+
+
+def _allowed(points, pos, previous=None, lo=5.0, hi=80.0) -> set[str]:
+    a = allowed_moves(_map(points), np.asarray(pos, float), C, False, lo, hi, previous)
+    assert a.dtype == np.float32 and a.shape == (7,) and set(np.unique(a)) <= {0.0, 1.0}
+    return {NAMES[i] for i in np.flatnonzero(a)}
+
+
+def test_the_corridor_test_equals_a_per_point_reference():
+    rng = np.random.default_rng(4)
+    pos = np.array([1.0, -2.0, -20.0])
+    for _ in range(200):
+        pts = pos + rng.uniform(-9, 9, size=(rng.integers(1, 6), 3))
+        u = action_vectors(False)[rng.integers(6)]
+        ref = False
+        for y in pts:                                    # one point at a time: along the move, off its line
+            d = y - pos
+            along = float(d @ u)
+            off = float(np.sqrt(((d - along * u) ** 2).sum()))
+            ref |= 0 < along <= C + 2.0 and off <= 2.0
+        assert corridor_blocked(pts, pos, u, C) == ref
+    assert not corridor_blocked(np.zeros((0, 3)), pos, action_vectors(False)[0], C)
+
+
+def test_walls_block_their_moves_and_a_blind_descent_is_refused():
+    pos = [0.0, 0.0, -20.0]
+    ground_far = [[40.0, 40.0, 0.0]]                                   # seen, but not under the vehicle
+    assert _allowed(ground_far, pos) == {"+N", "+E", "-N", "-E", "-D"}  # nothing seen below: no +D
+    under = ground_far + [[0.5, 0.5, 0.0]]                             # the ground 20 m below, within 2 m of the vertical
+    assert _allowed(under, pos) == {"+N", "+E", "+D", "-N", "-E", "-D"}
+    wall = under + [[6.0, y, -20.0] for y in np.linspace(-3, 3, 13)]   # a wall 6 m north, across the +N corridor
+    assert _allowed(wall, pos) == {"+E", "+D", "-N", "-E", "-D"}
+    roof = under + [[0.0, 0.0, -14.0]]                                 # a point 6 m below: +D's corridor (≤ 7 m)
+    assert "+D" not in _allowed(roof, pos) and seen_below(_map(roof), np.array(pos))
+
+
+def test_altitude_limits_reversal_and_hold():
+    under = [[0.0, 0.0, 0.0]]
+    assert "-D" not in _allowed(under, [0.0, 0.0, -80.0])               # 85 m would pass max_altitude_m
+    assert "+D" not in _allowed(under, [0.0, 0.0, -5.0])                # 0 m would pass min_altitude_m
+    came_from_south = np.array([-C, 0.0, -20.0])
+    assert "-N" not in _allowed(under, [0.0, 0.0, -20.0], came_from_south)
+    # boxed in on every side but the way back: the reversal is allowed (better than holding)
+    box = under + [[6.0, 0.0, -20.0], [0.0, 6.0, -20.0], [0.0, -6.0, -20.0], [0.0, 0.0, -26.0], [0.0, 0.0, -14.0]]
+    assert _allowed(box, [0.0, 0.0, -20.0], came_from_south) == {"-N"}
+    assert _allowed(box + [[-6.0, 0.0, -20.0]], [0.0, 0.0, -20.0], came_from_south) == {"hold"}
+    assert _allowed([], [0.0, 0.0, -20.0]) == {"+N", "+E", "-N", "-E", "-D"}   # an empty map: no descent
+
+
+def test_shielded_order_puts_the_allowed_moves_first_by_q():
+    q = np.array([5.0, 1.0, 3.0, 4.0, 3.0, 0.0, 9.0])
+    allowed = np.array([0, 1, 1, 0, 1, 1, 0], np.float32)
+    assert shielded_order(q, allowed) == [2, 4, 1, 5, 6, 0, 3]          # ties: the lower index
+    assert shielded_order(q, None) == [6, 0, 3, 2, 4, 1, 5]
+
+
+def _shield_env(tiny_config, tmp_path, *extra):
+    from sim.env import LidarMappingEnv
+    cfg = tiny_config(tmp_path, "explorer.shield=true", *extra)
+    return cfg, LidarMappingEnv(cfg)
+
+
+def test_the_env_observation_carries_the_shield_the_controller_would_compute(tiny_config, tmp_path):
+    """Every step's obs["allowed"] is in the observation space and equals allowed_moves over the env's own map,
+    position and previous position; a random walk among the allowed moves never collides in the tiny room."""
+    cfg, env = _shield_env(tiny_config, tmp_path)
+    m = cfg.mdp
+    obs, info = env.reset(seed=11)
+    rng = np.random.default_rng(0)
+    base, previous = env.unwrapped, None
+    for _ in range(m.max_steps):
+        want = allowed_moves(base.point_map, np.asarray(info["position_ned"]), m.c_step_m, m.planar,
+                             m.min_altitude_m, m.max_altitude_m, previous)
+        assert env.observation_space.contains(obs) and np.array_equal(obs["allowed"], want)
+        previous = np.asarray(info["position_ned"]).copy()
+        a = int(rng.choice(np.flatnonzero(obs["allowed"])))
+        obs, r, term, trunc, info = env.step(a)
+        assert not info["collision"]
+        if term or trunc:
+            break
+    env.close()
+
+
+def test_epsilon_greedy_and_the_apex_actor_take_allowed_moves_only(tiny_config, tmp_path):
+    from policy.apex.actor import Actor
+    from policy.dqn import epsilon_greedy
+    from policy.networks import make_network, spec_from_config
+    cfg, env = _shield_env(tiny_config, tmp_path)
+    net = make_network(spec_from_config(cfg))
+    obs, _ = env.reset(seed=2)
+    env.close()
+    rng = np.random.default_rng(1)
+    obs_list = []
+    for k in range(40):                                    # the env's observation with varied masks
+        o = dict(obs)
+        o["allowed"] = np.zeros(7, np.float32)
+        o["allowed"][[k % 7, (3 * k + 1) % 7]] = 1.0
+        obs_list.append(o)
+    allowed = np.stack([o["allowed"] for o in obs_list]) > 0
+    for eps in (1.0, 0.0):
+        acts = epsilon_greedy(net, obs_list, eps, rng, 7)
+        assert allowed[np.arange(40), acts].all()
+    with torch.no_grad():
+        q = net(*(torch.as_tensor(np.stack([o[k] for o in obs_list])) for k in ("matrices", "position"))).numpy()
+    best = [shielded_order(q[i], obs_list[i]["allowed"])[0] for i in range(40)]
+    assert list(epsilon_greedy(net, obs_list, 0.0, rng, 7)) == best
+    actor = Actor(cfg.to_dict(), 0, [1.0, 0.0], [3, 4])
+    try:
+        assert all(allowed[i, a] for i, a in enumerate(actor._act(obs_list[:2], [1.0, 0.0])))
+        exp = actor.collect(2 * cfg.mdp.max_steps)
+        assert not any(ep["collision"] for ep in exp.episodes)
+    finally:
+        actor.close()
+
+
+def test_policies_in_evaluation_and_flight_obey_the_shield(tiny_config, tmp_path):
+    pytest.importorskip("onnxruntime")
+    from mission.decision.runtimes import load_policy
+    from policy.files import DQNPolicy, export_policy, save_policy
+    from policy.networks import make_network, spec_from_config
+    cfg, env = _shield_env(tiny_config, tmp_path)
+    obs, _ = env.reset(seed=5)
+    env.close()
+    net = make_network(spec_from_config(cfg))
+    save_policy(tmp_path / "p", net, cfg)
+    onnx = export_policy(tmp_path / "p.pt", tmp_path / "exported")["onnx"]
+    for pol in (DQNPolicy.load(tmp_path / "p.pt", cfg), load_policy(str(onnx), cfg)):
+        q = pol.q_values(obs)
+        for only in range(7):
+            o = dict(obs, allowed=np.eye(7, dtype=np.float32)[only])
+            rest = sorted((a for a in range(7) if a != only), key=lambda a: (-q[a], a))
+            assert pol.act(o) == only and pol.preference(o) == [only] + rest
+
+
+def test_train_init_policy_warm_starts_both_networks(tiny_config, tmp_path):
+    from policy.dqn import Learner
+    from policy.files import PolicyFileError, save_policy
+    from policy.networks import make_network, spec_from_config
+    cfg = tiny_config(tmp_path)
+    torch.manual_seed(9)
+    src = make_network(spec_from_config(cfg))
+    save_policy(tmp_path / "src", src, cfg)
+    cfg.train.init_policy = str(tmp_path / "src.pt")
+    learner = Learner(cfg)
+    for net in (learner.q_net, learner.target_net):
+        for k, v in src.state_dict().items():
+            assert torch.equal(net.state_dict()[k], v)
+    other = tiny_config(tmp_path, "train.hidden_units=16")
+    other.train.init_policy = str(tmp_path / "src.pt")
+    with pytest.raises(PolicyFileError, match="differs"):
+        Learner(other)
