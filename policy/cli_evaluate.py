@@ -79,21 +79,18 @@ def _label_dir(item: str) -> tuple[str, pathlib.Path]:
     return label, d
 
 
-def _reads_grids(spec_path: pathlib.Path) -> bool:
-    try:
-        spec = json.loads(spec_path.with_suffix(".json").read_text())
-    except (OSError, ValueError):
-        return False
-    return "grids" in (spec.get("observation") or {})
-
-
 def eval_config(cfg, files: list[pathlib.Path], long: int):
-    """The config episodes run under: horizon long·T, Eq. 6-8 reward, grids on when a policy reads them."""
+    """The config episodes run under: horizon long·T, Eq. 6-8 reward, and the explorer observation (with the
+    move shield if it was trained with one) when a policy reads it and ``cfg`` does not build it
+    (:func:`mission.decision.runtimes.observation_for`)."""
+    from mission.decision.runtimes import observation_for
     from policy.evaluate import with_overrides
-    sets = [f"mdp.max_steps={cfg.mdp.max_steps * long}", "explorer.novelty_reward=0.0"]
-    if any(_reads_grids(f) for f in files):
-        sets.append("explorer.enabled=true")
-    return with_overrides(cfg, sets)
+    for f in files:
+        cfg, adopted = observation_for(str(f), cfg)
+        if adopted:
+            print(adopted)
+            break
+    return with_overrides(cfg, [f"mdp.max_steps={cfg.mdp.max_steps * long}", "explorer.novelty_reward=0.0"])
 
 
 def _run(args, cfg) -> int:

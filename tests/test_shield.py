@@ -169,3 +169,34 @@ def test_train_init_policy_warm_starts_both_networks(tiny_config, tmp_path):
     other.train.init_policy = str(tmp_path / "src.pt")
     with pytest.raises(PolicyFileError, match="differs"):
         Learner(other)
+
+
+def test_a_policy_file_brings_its_explorer_observation_to_a_config_without_it(tiny_config, tmp_path):
+    """`fly`/`demo`/`evaluate` with the default config and an explorer policy: the grids (its spec's settings)
+    and the move shield it was trained with are switched on, with a line saying so; load_policy still refuses
+    the plain config, and a config that builds the explorer itself is kept as it is."""
+    pytest.importorskip("onnxruntime")
+    from mission.decision.runtimes import PolicyLoadError, load_policy, observation_for
+    from policy.files import export_policy, save_policy
+    from policy.networks import make_network, spec_from_config
+    trained = tiny_config(tmp_path, "explorer.enabled=true", "explorer.shield=true", "explorer.grid_cells=7",
+                          "explorer.coarse_factor=3")
+    save_policy(tmp_path / "ex", make_network(spec_from_config(trained)), trained)
+    stem = export_policy(tmp_path / "ex.pt", tmp_path / "exported")["json"].with_suffix("")
+    plain = tiny_config(tmp_path)
+    with pytest.raises(PolicyLoadError, match="explorer grids"):
+        load_policy(str(stem), plain)
+    for name in (str(stem), str(stem) + ".onnx", str(tmp_path / "ex.pt")):
+        cfg, note = observation_for(name, plain)
+        assert note and "explorer.shield" in note
+        assert cfg.explorer.enabled and cfg.explorer.shield and cfg.explorer.grid_cells == 7
+        assert cfg.explorer.coarse_factor == 3 and cfg.mdp == plain.mdp and cfg.lidar == plain.lidar
+    pol = load_policy(str(stem), cfg)
+    from sim.env import LidarMappingEnv
+    env = LidarMappingEnv(cfg)
+    obs, _ = env.reset(seed=1)
+    assert obs["grids"].shape == (6, 7, 7) and pol.act(obs) in np.flatnonzero(obs["allowed"])
+    env.close()
+    assert observation_for("greedy", plain) == (plain, None)
+    assert observation_for(str(stem), trained) == (trained, None)
+    assert observation_for(str(tmp_path / "missing"), plain) == (plain, None)

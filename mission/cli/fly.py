@@ -53,7 +53,7 @@ def _run(args: argparse.Namespace, cfg: Config) -> int:
     from mission.lidar.driver import LidarDriver, LidarError
     from mission.lidar.models import LidarModelError, beam_pattern
     from mission.mavlink.client import LinkError, MavLink
-    from mission.decision.runtimes import PolicyLoadError, load_policy
+    from mission.decision.runtimes import PolicyLoadError, load_policy, observation_for
     from mission.flight.runlog import RunLog
     from mission.products.georef import from_link
 
@@ -72,6 +72,9 @@ def _run(args: argparse.Namespace, cfg: Config) -> int:
         key = load_key(key_file) if key_file else None
     except SigningKeyError as e:
         raise CommandError(str(e), status=2) from None
+    cfg, adopted = observation_for(args.policy, cfg)      # a policy file flies the observation it was trained on
+    if adopted:
+        print(adopted)
     try:
         policy = load_policy(args.policy, cfg, seed=args.seed)
     except PolicyLoadError as e:

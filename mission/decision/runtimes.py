@@ -205,6 +205,35 @@ def explorer_spec(cfg: Config) -> dict:
     return {k: getattr(cfg.explorer, k) for k in EXPLORER_KEYS}
 
 
+def observation_for(policy: str, cfg: Config) -> tuple[Config, str | None]:
+    """The config whose observation ``policy`` (a name; a stem, .json, .onnx, .ts or .pt file) reads: ``cfg``
+    itself, or, when the policy file reads the explorer grids and ``cfg`` does not build them, ``cfg`` with
+    the explorer observation the policy was trained with (the grid settings of its spec, ``explorer.shield``
+    of its training config) and a line saying so.
+
+    A policy file thus flies with the default config as it was trained (the bundled explorer policy does);
+    a config that enables the explorer itself is used as it is. Unreadable files are left to
+    :func:`load_policy` to report."""
+    if policy in BUILTIN or cfg.explorer.enabled:
+        return cfg, None
+    path = pathlib.Path(policy)
+    path = path.with_suffix(".json") if path.suffix in (".pt", ".json", *RUNTIMES) else path.with_name(path.name + ".json")
+    try:
+        meta = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return cfg, None
+    if not isinstance(meta, dict) or "grids" not in (meta.get("observation") or {}):
+        return cfg, None
+    from mission.config import build_config
+    data = cfg.to_dict()
+    spec_ex = meta.get("explorer") or {}
+    shield = bool(((meta.get("config") or {}).get("explorer") or {}).get("shield", False))
+    data["explorer"].update({k: spec_ex[k] for k in EXPLORER_KEYS if k in spec_ex}, enabled=True, shield=shield)
+    note = (f"{path.name} reads the explorer observation: explorer.enabled{' and explorer.shield' if shield else ''} "
+            "on, grid settings from its spec")
+    return build_config(data, source=f"{cfg.source} + {path.name}'s observation"), note
+
+
 def _same(a, b) -> bool:
     if isinstance(b, float) and isinstance(a, (int, float)) and not isinstance(a, bool):
         return abs(a - b) <= 1e-9 * max(1.0, abs(b))
