@@ -84,11 +84,12 @@ def _inner_export(folder: str) -> dict:
             "ts_bytes": files["torchscript"].stat().st_size, "onnx_bytes": files["onnx"].stat().st_size}
 
 
-def _observations(n: int, rows: int, cols: int):
+def _observations(n: int, cfg):
+    """``n`` random observations of the shapes ``cfg`` builds (the policy's, see ``observation_for``)."""
     import numpy as np
+    from mission.decision.runtimes import example_observation
     rng = np.random.default_rng(0)
-    return [{"matrices": rng.random((2, rows, cols), dtype=np.float32),
-             "position": rng.normal(0, 30, 3).astype(np.float32)} for _ in range(n)]
+    return [example_observation(cfg, rng) for _ in range(n)]
 
 
 def _inner_latency(runtime: str, path: str, decisions: int) -> dict:
@@ -99,13 +100,13 @@ def _inner_latency(runtime: str, path: str, decisions: int) -> dict:
     import numpy as np
     from mission.config import load_config
     cfg = load_config(str(ROOT / "configs" / "default.yaml"))
-    p = cfg.perception
-    from mission.decision.runtimes import load_policy
+    from mission.decision.runtimes import load_policy, observation_for
+    cfg, _ = observation_for(path, cfg)                  # an explorer policy's grids and shield, as `fly` does
     pol = load_policy(path, cfg)                         # NAME.onnx → onnxruntime, NAME.ts → torch
     assert pol.runtime == runtime, (pol.runtime, runtime)
     act = pol.act
     load_s = time.perf_counter() - t0
-    obs = _observations(256, p.n_rows, p.m_cols)
+    obs = _observations(256, cfg)
     actions = [act(o) for o in obs]                      # also the warm-up
     times, cpu = np.empty(decisions), np.empty(decisions)
     for i in range(decisions):

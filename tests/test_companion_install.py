@@ -63,11 +63,12 @@ def test_companion_venv_has_no_simulator_or_training_stack(venv, tmp_path):
                      cwd=tmp_path)
     assert where.returncode == 0 and str(venv) in where.stdout, where.stdout + where.stderr
     # the bundled network runs on onnxruntime there, and torch is never imported on that path
+    bundled = str(_bundled_policy(venv))
     load = _in_venv(venv, "python", "-c", "import sys, numpy as np; from mission.config import load_config; "
-                    "from mission.decision.runtimes import load_policy; "
-                    f"pol = load_policy({str(_bundled_policy(venv))!r}, "
-                    f"load_config({str(ROOT / 'configs' / 'default.yaml')!r})); "
-                    "a = pol.act({'matrices': np.zeros((2, 32, 16), np.float32), 'position': np.zeros(3, np.float32)}); "
+                    "from mission.decision.runtimes import example_observation, load_policy, observation_for; "
+                    f"cfg, _ = observation_for({bundled!r}, load_config({str(ROOT / 'configs' / 'default.yaml')!r})); "
+                    f"pol = load_policy({bundled!r}, cfg); "
+                    "a = pol.act(example_observation(cfg, np.random.default_rng(0))); "
                     "print(pol.runtime, a in range(7), 'torch' in sys.modules)", cwd=tmp_path)
     assert load.returncode == 0, load.stderr
     assert load.stdout.split() == ["onnxruntime", "True", "False"], load.stdout

@@ -311,13 +311,14 @@ def test_bundled_onnx_policy_chooses_the_bundled_torchscript_actions():
     import pathlib
     stem = pathlib.Path(__file__).resolve().parent.parent / "policy" / "pretrained" / "default"
     assert stem.with_suffix(".onnx").stat().st_size <= 2 * 1024 * 1024
-    cfg = load_config(None)
+    from mission.decision.runtimes import example_observation, observation_for
+    cfg, _ = observation_for(str(stem), load_config(None))      # the explorer's grids and shield, as `fly` does
     onnx_pol, ts_pol = load_policy(str(stem), cfg), load_policy(str(stem.with_suffix(".ts")), cfg)
     assert (onnx_pol.runtime, ts_pol.runtime) == ("onnxruntime", "torchscript")
     rng = np.random.default_rng(0)
     for _ in range(200):
-        obs = {"matrices": (rng.random((2, 32, 16)) * rng.uniform(0, 1)).astype(np.float32),
-               "position": rng.normal(0, 30, 3).astype(np.float32)}
+        obs = example_observation(cfg, rng)
+        obs["matrices"] *= rng.uniform(0, 1)
         q_onnx, q_ts = onnx_pol.q_values(obs), ts_pol.q_values(obs)
         np.testing.assert_allclose(q_onnx, q_ts, rtol=1e-5, atol=1e-5)
         assert onnx_pol.act(obs) == ts_pol.act(obs)

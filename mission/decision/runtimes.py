@@ -205,6 +205,24 @@ def explorer_spec(cfg: Config) -> dict:
     return {k: getattr(cfg.explorer, k) for k in EXPLORER_KEYS}
 
 
+def example_observation(cfg: Config, rng: np.random.Generator | None = None) -> dict[str, np.ndarray]:
+    """An observation of the keys and shapes ``cfg`` builds (:class:`mission.perception.Observer`): zeros, or
+    with ``rng`` random matrices in [0, 1), a position ~ N(0, 30 m) and grids in [−2, 1]; every move allowed.
+    For checking and timing a policy without a flight."""
+    p = cfg.perception
+    obs = {"matrices": np.zeros((2, p.n_rows, p.m_cols), np.float32), "position": np.zeros(3, np.float32)}
+    if rng is not None:
+        obs = {"matrices": rng.random((2, p.n_rows, p.m_cols), dtype=np.float32),
+               "position": rng.normal(0, 30, 3).astype(np.float32)}
+    if cfg.explorer.enabled:
+        from mission.perception.explorer import grid_shape
+        shape = grid_shape(cfg.explorer)
+        obs["grids"] = np.zeros(shape, np.float32) if rng is None else rng.uniform(-2, 1, shape).astype(np.float32)
+    if cfg.explorer.shield:
+        obs["allowed"] = np.ones(len(action_names(cfg.mdp.planar)), np.float32)
+    return obs
+
+
 def observation_for(policy: str, cfg: Config) -> tuple[Config, str | None]:
     """The config whose observation ``policy`` (a name; a stem, .json, .onnx, .ts or .pt file) reads: ``cfg``
     itself, or, when the policy file reads the explorer grids and ``cfg`` does not build them, ``cfg`` with
@@ -379,13 +397,8 @@ def load_policy(spec: str, cfg: Config, seed: int | None = 0, torch_threads: int
     else:
         pol = TorchScriptPolicy(_torchscript_module(path, torch_threads), meta, path.stem)
     n_actions = len(action_names(cfg.mdp.planar))
-    probe = {"matrices": np.zeros((2, cfg.perception.n_rows, cfg.perception.m_cols), np.float32),
-             "position": np.zeros(3, np.float32)}
-    if cfg.explorer.enabled:
-        from mission.perception.explorer import grid_shape
-        probe["grids"] = np.zeros(grid_shape(cfg.explorer), np.float32)
     try:
-        q = pol.q_values(probe)
+        q = pol.q_values(example_observation(cfg))
     except Exception as e:  # noqa: BLE001
         raise PolicyLoadError(f"policy {path} fails on an observation of shape (2, {cfg.perception.n_rows}, "
                               f"{cfg.perception.m_cols}): {_first_line(e)}") from None

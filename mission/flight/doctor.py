@@ -449,15 +449,14 @@ def _autopilot_clock(link) -> Check:
 def policy_check(spec: str, cfg: Config, decisions: int = 200) -> Check:
     """Load the policy as `aerolidar fly` would and time ``decisions`` decisions on one observation."""
     import numpy as np
-    from mission.decision.runtimes import PolicyLoadError, load_policy
+    from mission.decision.runtimes import PolicyLoadError, example_observation, load_policy, observation_for
+    cfg, _ = observation_for(spec, cfg)                    # as `aerolidar fly` builds the policy's observation
     try:
         pol = load_policy(spec, cfg)
     except PolicyLoadError as e:
         return Check("policy", FAIL, str(e), "pass --policy greedy|random or an exported NAME (NAME.onnx and/or NAME.ts "
                      "with NAME.json beside it, made by `aerolidar export`); copy them to the companion")
-    p = cfg.perception
-    obs = {"matrices": np.random.default_rng(0).random((2, p.n_rows, p.m_cols), dtype=np.float32),
-           "position": np.zeros(3, np.float32)}
+    obs = example_observation(cfg, np.random.default_rng(0))
     times = []
     for _ in range(decisions):
         t = time.perf_counter()
