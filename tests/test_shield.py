@@ -54,17 +54,28 @@ def test_walls_block_their_moves_and_a_blind_descent_is_refused():
     assert "+D" not in _allowed(roof, pos) and seen_below(_map(roof), np.array(pos))
 
 
-def test_altitude_limits_reversal_and_hold():
+def test_altitude_limits_reversal_and_a_way_out_when_boxed_in():
     under = [[0.0, 0.0, 0.0]]
     assert "-D" not in _allowed(under, [0.0, 0.0, -80.0])               # 85 m would pass max_altitude_m
     assert "+D" not in _allowed(under, [0.0, 0.0, -5.0])                # 0 m would pass min_altitude_m
     came_from_south = np.array([-C, 0.0, -20.0])
     assert "-N" not in _allowed(under, [0.0, 0.0, -20.0], came_from_south)
-    # boxed in on every side but the way back: the reversal is allowed (better than holding)
+    # blocked on every side but the way back: the reversal is allowed (better than holding)
     box = under + [[6.0, 0.0, -20.0], [0.0, 6.0, -20.0], [0.0, -6.0, -20.0], [0.0, 0.0, -26.0], [0.0, 0.0, -14.0]]
     assert _allowed(box, [0.0, 0.0, -20.0], came_from_south) == {"-N"}
-    assert _allowed(box + [[-6.0, 0.0, -20.0]], [0.0, 0.0, -20.0], came_from_south) == {"hold"}
+    # a gap 3 m wide north (points 1.5 m either side of the +N line) and every other way blocked: the 1 m
+    # corridor lets it through; with another way open, the 2 m corridor keeps it out of the gap
+    walls = under + [[0.0, 0.0, -26.0], [0.0, 0.0, -14.0], [0.0, 4.0, -20.0], [0.0, -4.0, -20.0], [-4.0, 0.0, -20.0]]
+    gap = walls + [[x, y, -20.0] for x in (1.0, 3.0, 5.0) for y in (-1.5, 1.5)]
+    assert _allowed(gap, [0.0, 0.0, -20.0]) == {"+N"}
+    assert _allowed([p for p in gap if p != [-4.0, 0.0, -20.0]], [0.0, 0.0, -20.0]) == {"-N"}
+    # boxed in (a spawn between tree crowns): the moves with the most room ahead, never a hold for ever
+    boxed = under + [[3.0, 0.0, -20.0], [0.0, 6.5, -20.0], [0.0, -6.5, -20.0], [-4.0, 0.0, -20.0],
+                     [0.0, 0.0, -26.0], [0.0, 0.0, -14.0]]
+    assert _allowed(boxed, [0.0, 0.0, -20.0], came_from_south) == {"+E", "-E"}
+    assert _allowed([[0.0, 0.0, 0.0]], [0.0, 0.0, -20.0], None, lo=20.0, hi=20.0) == {"+N", "+E", "-N", "-E"}
     assert _allowed([], [0.0, 0.0, -20.0]) == {"+N", "+E", "-N", "-E", "-D"}   # an empty map: no descent
+    assert _allowed([], [0.0, 0.0, -5.0], None, lo=5.0, hi=5.0) == {"+N", "+E", "-N", "-E"}
 
 
 def test_shielded_order_puts_the_allowed_moves_first_by_q():

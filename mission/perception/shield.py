@@ -16,13 +16,19 @@ controller compute the same mask. For each action a with unit NED displacement u
 * a **reversal** (the move back to where the last step started, ``previous_ned``) is allowed only when no
   other move is: a deterministic policy whose observation repeats would otherwise oscillate between two
   cells forever, scanning what it has already scanned;
-* *hold* is allowed only when every move is blocked or clipped (a scan from where it already scanned adds
-  nothing).
+* **a narrow way out**: when every move is blocked (e.g. a spawn in a gap between tree crowns) the same tests
+  run with a corridor of ``NARROW_CORRIDOR_M`` (1 m, twice the vehicle's 0.5 m collision radius);
+* **boxed in** (blocked even so): the moves whose corridor's nearest point lies furthest ahead are allowed
+  (the way out with the most room), since holding would repeat the same scan for the rest of the mission;
+* *hold* is allowed only when no move is left at all (a scan from where it already scanned adds nothing;
+  horizontal moves are never clipped, so in practice the shield never holds).
 
 :func:`allowed_moves` returns (A,) float32, 1 = allowed, in :mod:`mission.actions` order. Units: NED metres
 (altitude above home = −down, home at down 0, as the env and the planners take it).
 """
 from __future__ import annotations
+
+import math
 
 import numpy as np
 
@@ -31,17 +37,26 @@ from mission.perception.neighbourhood import points_within
 
 LOOKAHEAD_M = 2.0
 CORRIDOR_M = 2.0
+NARROW_CORRIDOR_M = 1.0
 
 
 def corridor_blocked(points_ned: np.ndarray, position_ned: np.ndarray, unit_ned: np.ndarray, c_step_m: float,
                      corridor_m: float = CORRIDOR_M, lookahead_m: float = LOOKAHEAD_M) -> bool:
     """Whether a point of ``points_ned`` (K, 3) lies in the corridor of a C_step move along ``unit_ned`` (3,)."""
+    return clearance_m(points_ned, position_ned, unit_ned, c_step_m, corridor_m, lookahead_m) < math.inf
+
+
+def clearance_m(points_ned: np.ndarray, position_ned: np.ndarray, unit_ned: np.ndarray, c_step_m: float,
+                corridor_m: float = CORRIDOR_M, lookahead_m: float = LOOKAHEAD_M) -> float:
+    """Metres along ``unit_ned`` (3,) to the nearest point of ``points_ned`` (K, 3) in the move's corridor
+    (0 < along ≤ C_step + lookahead, off the line ≤ corridor_m); inf when the corridor is empty."""
     if len(points_ned) == 0:
-        return False
+        return math.inf
     rel = np.asarray(points_ned, np.float64) - np.asarray(position_ned, np.float64)
     along = rel @ unit_ned
     lateral = np.linalg.norm(rel - along[:, None] * unit_ned, axis=1)
-    return bool(np.any((along > 0) & (along <= c_step_m + lookahead_m) & (lateral <= corridor_m)))
+    inside = (along > 0) & (along <= c_step_m + lookahead_m) & (lateral <= corridor_m)
+    return float(along[inside].min()) if inside.any() else math.inf
 
 
 def seen_below(map_, position_ned: np.ndarray, corridor_m: float = CORRIDOR_M) -> bool:
@@ -62,20 +77,26 @@ def allowed_moves(map_, position_ned: np.ndarray, c_step_m: float, planar: bool,
     names, vectors = action_names(planar), action_vectors(planar)
     reach = c_step_m + LOOKAHEAD_M + CORRIDOR_M
     near = points_within(map_, pos, reach) if len(map_) else np.zeros((0, 3))
-    free = np.zeros(len(names), bool)
-    for a, u in enumerate(vectors):
-        if names[a] == "hold":
-            continue
-        altitude = -(pos[2] + c_step_m * u[2])
-        if not min_altitude_m - 1e-6 <= altitude <= max_altitude_m + 1e-6:
-            continue
-        if u[2] > 0 and not seen_below(map_, pos):
-            continue
-        free[a] = not corridor_blocked(near, pos, u, c_step_m)
+    for corridor in (CORRIDOR_M, NARROW_CORRIDOR_M):
+        room = np.full(len(names), -1.0)              # clearance of each move; −1: clipped or a blind descent
+        for a, u in enumerate(vectors):
+            if names[a] == "hold":
+                continue
+            altitude = -(pos[2] + c_step_m * u[2])
+            if not min_altitude_m - 1e-6 <= altitude <= max_altitude_m + 1e-6:
+                continue
+            if u[2] > 0 and not seen_below(map_, pos):
+                continue
+            room[a] = clearance_m(near, pos, u, c_step_m, corridor)
+        free = room == math.inf
+        if free.any():
+            break
     if previous_ned is not None:
         back = np.linalg.norm(pos + c_step_m * vectors - np.asarray(previous_ned, np.float64), axis=1) < 0.5 * c_step_m
         if (free & ~back).any():
             free &= ~back
+    if not free.any() and room.max() >= 0:            # boxed in: the way out with the most room
+        free = room == room.max()
     if not free.any():
         free[names.index("hold")] = True
     return free.astype(np.float32)
