@@ -170,3 +170,28 @@ def test_resume_after_the_driver_is_killed_continues_from_the_checkpoint(tmp_pat
     steps = [int(e["step"]) for e in _rows(run / "episodes.csv")]
     assert steps == sorted(steps) and steps[-1] <= result.steps               # rows past the checkpoint were dropped
     assert len({e["episode"] for e in _rows(run / "episodes.csv")}) == len(steps)
+
+
+def test_sigterm_stops_the_driver_like_ctrl_c_with_a_checkpoint(tmp_path, tiny_config, cluster):
+    """`kill PID` (a scheduler's or `timeout`'s SIGTERM) of `aerolidar train --workers 2`: exit 130 after a
+    final checkpoint of the steps taken since the last periodic one (Ray's own driver handler died with 15)."""
+    cfg, run = _run_folder(tmp_path, tiny_config, "train.total_steps=100000", "train.checkpoint_every_steps=1000",
+                           f"apex.address={cluster.address}", "apex.workers=2", "apex.actor_cpus=0.5")
+    driver = subprocess.Popen([sys.executable, "-m", "aerolidar", "train", "--config", str(run / "config.yaml"),
+                               "--out", str(run), "--no-progress"],
+                              stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    try:
+        def trained():
+            if driver.poll() is not None:
+                raise AssertionError(f"the driver ended early: {driver.stderr.read()[-2000:]}")
+            rows = (run / "train.csv").exists() and _rows(run / "train.csv")
+            return bool(rows) and int(rows[-1]["step"]) >= 300
+        _wait_for(trained, 90, "300 env steps in train.csv")
+        driver.send_signal(signal.SIGTERM)
+        assert driver.wait(60) == 130, driver.stderr.read()[-2000:]
+    finally:
+        if driver.poll() is None:
+            driver.kill()
+    assert "interrupted" in driver.stderr.read()
+    saved = load_checkpoint(run / "checkpoint.pt")["counters"]
+    assert 300 <= saved["step"] < 1000                   # not a periodic one: those come every 1000 steps

@@ -21,6 +21,8 @@ from __future__ import annotations
 import json
 import math
 import pathlib
+import signal
+import threading
 import time
 from dataclasses import asdict, dataclass
 
@@ -233,7 +235,10 @@ def train_distributed(cfg: Config, run_dir: pathlib.Path, *, resume: bool = Fals
     c = me.c
     end = tc.total_steps if stop_after_steps is None else min(tc.total_steps, stop_after_steps)
     epsilons = actor_rungs(ax.workers, ax.envs_per_actor, ax.epsilon, ax.epsilon_alpha)   # per actor, per env
+    on_term = signal.getsignal(signal.SIGTERM)
     info = connect(ax.address, ax.workers, ax.actor_cpus)
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGTERM, on_term)      # Ray's driver put in its own, which exits without a checkpoint
     fleet = Fleet(cfg.to_dict(), epsilons, [tc.seed, c.generation], me.run_dir, max_restarts=ax.actor_max_restarts,
                   actor_cpus=ax.actor_cpus, batch_steps=ax.batch_steps, in_flight=ax.batches_in_flight)
     try:
