@@ -39,8 +39,8 @@ def td_loss(q_net: QNetwork, target_net: QNetwork, batch: Batch, *, double: bool
     """Importance-weighted Huber TD loss (+ CQL term when ``cql_alpha`` > 0).
 
     Target: y = R + discount · Q_target(s', a*), a* = argmax Q_target(s') (or argmax Q_online(s') when
-    ``double``). CQL adds α · mean(logsumexp_a Q(s, a) − Q(s, a_data)). Returns (loss, td_error (B,),
-    Q(s, a) (B,)).
+    ``double``), the argmax over the moves the shield allows in s' when the batch has ``next_allowed``.
+    CQL adds α · mean(logsumexp_a Q(s, a) − Q(s, a_data)). Returns (loss, td_error (B,), Q(s, a) (B,)).
     """
     inputs = [torch.from_numpy(x) for x in batch.inputs()]
     next_inputs = [torch.from_numpy(x) for x in batch.next_inputs()]
@@ -49,17 +49,23 @@ def td_loss(q_net: QNetwork, target_net: QNetwork, batch: Batch, *, double: bool
     q = q_all.gather(1, action[:, None]).squeeze(1)
     with torch.no_grad():
         q_next_target = target_net(*next_inputs)
+        allowed = None if batch.next_allowed is None else torch.from_numpy(batch.next_allowed)
         if double:
-            a_star = q_net(*next_inputs).argmax(dim=1, keepdim=True)
+            a_star = shielded(q_net(*next_inputs), allowed).argmax(dim=1, keepdim=True)
             q_next = q_next_target.gather(1, a_star).squeeze(1)
         else:
-            q_next = q_next_target.max(dim=1).values
+            q_next = shielded(q_next_target, allowed).max(dim=1).values
         y = torch.from_numpy(batch.reward) + torch.from_numpy(batch.discount) * q_next
     td = y - q
     loss = (torch.from_numpy(batch.weight) * F.smooth_l1_loss(q, y, reduction="none")).mean()
     if cql_alpha > 0:
         loss = loss + cql_alpha * (torch.logsumexp(q_all, dim=1) - q).mean()
     return loss, td.detach(), q.detach()
+
+
+def shielded(q: torch.Tensor, allowed: torch.Tensor | None) -> torch.Tensor:
+    """Q-values (B, A) with the actions ``allowed`` (B, A) bool marks False set to −inf (None: unchanged)."""
+    return q if allowed is None else q.masked_fill(~allowed, float("-inf"))
 
 
 def gradient_step(q_net: QNetwork, target_net: QNetwork, optimizer: torch.optim.Optimizer, batch: Batch,
@@ -98,7 +104,8 @@ class Learner:
         self.optimizer = torch.optim.Adam(self.q_net.parameters(), lr=tc.learning_rate, fused=True)  # one kernel: -0.6 ms/step
         self.buffer = ReplayBuffer(tc.buffer_size, self.spec.n_rows, self.spec.m_cols, n_step=tc.n_step,
                                    gamma=tc.gamma, prioritized=tc.prioritized, alpha=tc.prioritized_alpha,
-                                   seed=tc.seed + 2, num_envs=tc.num_envs, grid_shape=self.spec.grid_shape)
+                                   seed=tc.seed + 2, num_envs=tc.num_envs, grid_shape=self.spec.grid_shape,
+                                   shield_actions=self.spec.n_actions if cfg.explorer.shield else 0)
 
     def _warm_start(self, path: str, cfg: Config) -> None:
         """Load the weights of the saved policy ``path`` (``train.init_policy``) into the online network."""
@@ -221,8 +228,7 @@ def shielded_argmax(q: torch.Tensor, observations: list[dict]) -> np.ndarray:
     """(B,) argmax of Q (B, A) over the actions each observation's shield allows (all without a shield)."""
     if "allowed" not in observations[0]:
         return q.argmax(dim=1).numpy()
-    allowed = torch.as_tensor(np.stack([o["allowed"] for o in observations]) > 0.5)
-    return q.masked_fill(~allowed, float("-inf")).argmax(dim=1).numpy()
+    return shielded(q, torch.as_tensor(np.stack([o["allowed"] for o in observations]) > 0.5)).argmax(dim=1).numpy()
 
 
 def random_allowed(rng: np.random.Generator, allowed: np.ndarray) -> int:

@@ -7,7 +7,8 @@ with k = min(n, steps left in the episode) rewards,
     next_obs = s_{t+k}
     discount = γ^k, or 0 when the episode *terminated* within those k steps (a truncation bootstraps)
 
-so the TD target is always ``R + discount · max_a Q_target(next_obs, a)``.
+so the TD target is always ``R + discount · max_a Q_target(next_obs, a)``; with the move shield the max runs
+over the actions ``next_obs["allowed"]`` allows (stored as ``next_allowed``), the only ones the policy takes.
 
 Matrices are kept as float16 (their values lie in [0, a few]; 2^-11 relative error) to keep a 10⁵ buffer
 in a few hundred MB. Sampling uses the buffer's own numpy Generator, which is part of its state.
@@ -34,6 +35,7 @@ class Batch:
     index: np.ndarray         # slots, for update_priorities
     grids: np.ndarray | None = None        # (B, C, G, G) with the explorer observation, else None
     next_grids: np.ndarray | None = None
+    next_allowed: np.ndarray | None = None  # (B, A) bool: the moves the shield allows in s' (explorer.shield)
 
     def inputs(self) -> tuple[np.ndarray, ...]:
         """The network's inputs for s: (matrices, position[, grids])."""
@@ -57,6 +59,7 @@ class Transitions:
     discount: np.ndarray
     grids: np.ndarray | None = None          # (K, C, G, G) float16 with the explorer observation, else None
     next_grids: np.ndarray | None = None
+    next_allowed: np.ndarray | None = None   # (K, A) bool with the move shield, else None
 
     def __len__(self) -> int:
         return len(self.action)
@@ -152,13 +155,13 @@ class ReplayBuffer:
     """Ring buffer of n-step transitions; ``prioritized`` switches to proportional prioritised replay.
 
     ``add`` takes one env step of env ``env_index`` (so each of several envs keeps its own n-step window).
-    ``grid_shape`` (C, G, G) also stores the explorer observation's ``grids`` (float16); :meth:`extend`
-    (Ape-X transitions) carries the paper's observation only.
+    ``grid_shape`` (C, G, G) also stores the explorer observation's ``grids`` (float16); ``shield_actions``
+    A > 0 also stores ``next_obs["allowed"]`` (A,) as bool, for the shielded TD target.
     """
 
     def __init__(self, capacity: int, n_rows: int, m_cols: int, *, n_step: int = 1, gamma: float = 0.99,
                  prioritized: bool = False, alpha: float = 0.6, seed: int = 0, num_envs: int = 1,
-                 eps: float = 1e-6, grid_shape: tuple[int, int, int] | None = None):
+                 eps: float = 1e-6, grid_shape: tuple[int, int, int] | None = None, shield_actions: int = 0):
         if capacity < 1:
             raise ValueError(f"replay capacity must be ≥ 1, got {capacity}")
         self.capacity, self.n_step, self.gamma = int(capacity), int(n_step), float(gamma)
@@ -171,7 +174,8 @@ class ReplayBuffer:
         gshape = (self.capacity, *grid_shape) if grid_shape else (0, 0, 0, 0)
         self.grids = np.zeros(gshape, np.float16)           # the explorer grids (values in [-2, 1])
         self.next_grids = np.zeros(gshape, np.float16)
-        self.arrays = _ARRAYS + (("grids", "next_grids") if grid_shape else ())
+        self.next_allowed = np.ones((self.capacity if shield_actions else 0, max(int(shield_actions), 1)), bool)
+        self.arrays = _ARRAYS + (("grids", "next_grids") if grid_shape else ()) + (("next_allowed",) if shield_actions else ())
         self.action = np.zeros(self.capacity, np.int64)
         self.reward = np.zeros(self.capacity, np.float32)
         self.discount = np.zeros(self.capacity, np.float32)
@@ -204,6 +208,8 @@ class ReplayBuffer:
         if len(self.grids):
             self.grids[i] = obs["grids"]
             self.next_grids[i] = next_obs["grids"]
+        if len(self.next_allowed):
+            self.next_allowed[i] = np.asarray(next_obs["allowed"]) > 0.5
         if self.tree is not None:
             self.tree.set(np.array([i]), np.array([self.max_priority ** self.alpha]))
         self.pos = (i + 1) % self.capacity
@@ -221,13 +227,15 @@ class ReplayBuffer:
         if k > self.capacity:                                # only the last `capacity` survive anyway
             keep = np.arange(k - self.capacity, k)
             t = Transitions(*(None if getattr(t, f) is None else getattr(t, f)[keep]
-                              for f in _ARRAYS + ("grids", "next_grids")))
+                              for f in _ARRAYS + ("grids", "next_grids", "next_allowed")))
             slots, k = slots[keep], self.capacity
         for name in _ARRAYS:
             getattr(self, name)[slots] = getattr(t, name)
         if t.grids is not None and len(getattr(self, "grids", ())):   # a buffer with the explorer grids
             self.grids[slots] = t.grids
             self.next_grids[slots] = t.next_grids
+        if t.next_allowed is not None and len(self.next_allowed):
+            self.next_allowed[slots] = t.next_allowed
         if self.tree is not None:
             if priority is None:
                 p = np.full(k, self.max_priority)
@@ -267,7 +275,8 @@ class ReplayBuffer:
                  else (None, None))
         return Batch(self.matrices[idx].astype(np.float32), self.position[idx], self.action[idx],
                      self.reward[idx], self.next_matrices[idx].astype(np.float32), self.next_position[idx],
-                     self.discount[idx], weight, idx, *grids)
+                     self.discount[idx], weight, idx, *grids,
+                     self.next_allowed[idx] if len(self.next_allowed) else None)
 
     def update_priorities(self, index: np.ndarray, td_error: np.ndarray) -> None:
         """Set the priorities of sampled slots to |δ| + eps (no-op for uniform replay)."""

@@ -211,3 +211,44 @@ def test_a_policy_file_brings_its_explorer_observation_to_a_config_without_it(ti
     assert observation_for("greedy", plain) == (plain, None)
     assert observation_for(str(stem), trained) == (trained, None)
     assert observation_for(str(tmp_path / "missing"), plain) == (plain, None)
+
+
+def test_the_td_target_maximises_over_the_moves_the_shield_allows_in_s_next(tiny_config, tmp_path):
+    """Replay keeps next_obs["allowed"] (add, extend, a checkpoint's state); td_loss's target is
+    R + discount · max over the allowed a' of Q_target(s', a') (double: the online argmax among them)."""
+    from policy.apex.actor import pack
+    from policy.dqn import td_loss
+    from policy.networks import make_network, spec_from_config
+    from policy.replay import ReplayBuffer
+    cfg, env = _shield_env(tiny_config, tmp_path)
+    obs, _ = env.reset(seed=3)
+    env.close()
+    torch.manual_seed(0)
+    net, target = make_network(spec_from_config(cfg)), make_network(spec_from_config(cfg))
+    rng = np.random.default_rng(5)
+    items = []
+    for k in range(12):
+        o, o2 = dict(obs), dict(obs, position=obs["position"] + k)
+        o2["allowed"] = (rng.random(7) < 0.4).astype(np.float32)
+        o2["allowed"][k % 7] = 1.0
+        items.append((o, k % 7, float(k), o2, 0.9))
+    buf = ReplayBuffer(50, cfg.perception.n_rows, cfg.perception.m_cols, shield_actions=7, seed=1)
+    buf.extend(pack(items, allowed=True))
+    for o, a, r, o2, _ in items:
+        buf.add(o, a, r, o2, False, True)
+    again = ReplayBuffer(50, cfg.perception.n_rows, cfg.perception.m_cols, shield_actions=7, seed=1)
+    again.load_state_dict(buf.state_dict())
+    batch = again.sample(16)
+    want = np.stack([it[3]["allowed"] for it in items])[batch.index % 12] > 0.5
+    assert np.array_equal(batch.next_allowed, want)
+    with torch.no_grad():
+        q2 = target(torch.from_numpy(batch.next_matrices), torch.from_numpy(batch.next_position)).numpy()
+        q2_online = net(torch.from_numpy(batch.next_matrices), torch.from_numpy(batch.next_position)).numpy()
+        q = net(torch.from_numpy(batch.matrices), torch.from_numpy(batch.position)).numpy()
+    for double in (False, True):
+        _, td, _ = td_loss(net, target, batch, double=double)
+        for i in range(16):
+            ok = np.flatnonzero(want[i])
+            a_star = ok[np.argmax(q2_online[i, ok])] if double else ok[np.argmax(q2[i, ok])]
+            y = batch.reward[i] + batch.discount[i] * q2[i, a_star]
+            assert td[i].item() == pytest.approx(y - q[i, batch.action[i]], rel=1e-5, abs=1e-5)

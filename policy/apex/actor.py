@@ -17,7 +17,7 @@ import torch
 
 from mission.config import build_config
 from policy import networks
-from policy.dqn import random_allowed, shielded_argmax
+from policy.dqn import random_allowed, shielded, shielded_argmax
 from policy.networks import QNetwork, spec_from_config
 from policy.replay import NStepAccumulator, Transitions
 
@@ -58,15 +58,18 @@ class Experience:
     where: dict = field(default_factory=dict)     # node id and pid, filled in by the Ray side
 
 
-def pack(items: list[tuple], grids: bool = False) -> Transitions:
+def pack(items: list[tuple], grids: bool = False, allowed: bool = False) -> Transitions:
     """n-step tuples (obs, action, R, next_obs, discount) as arrays (matrices float16, as the replay keeps
-    them); ``grids``: the observations also carry the explorer's ``grids`` (stored float16 too)."""
+    them); ``grids``: the observations also carry the explorer's ``grids`` (stored float16 too); ``allowed``:
+    they carry the move shield's ``allowed``, kept for s' as bool (the shielded TD target)."""
     if not items:
         return Transitions(*(np.zeros((0,)) for _ in range(7)))
     extra = {}
     if grids:
         extra = {"grids": np.stack([t[0]["grids"] for t in items]).astype(np.float16),
                  "next_grids": np.stack([t[3]["grids"] for t in items]).astype(np.float16)}
+    if allowed:
+        extra["next_allowed"] = np.stack([t[3]["allowed"] for t in items]) > 0.5
     return Transitions(**extra,
         matrices=np.stack([t[0]["matrices"] for t in items]).astype(np.float16),
         next_matrices=np.stack([t[3]["matrices"] for t in items]).astype(np.float16),
@@ -137,13 +140,14 @@ class Actor:
                     self._new_episode(j)
                 else:
                     self.obs[j] = next_obs
-        transitions = pack(done_items, grids="grids" in self.inputs)
+        transitions = pack(done_items, grids="grids" in self.inputs, allowed=self.cfg.explorer.shield)
         priority = self.priorities(transitions)
         return Experience(self.index, transitions, priority, episodes, taken,
                           time.perf_counter() - t0, time.process_time() - c0, self.weights_version)
 
     def priorities(self, t: Transitions) -> np.ndarray:
-        """(K,) |R + discount · max_a Q(s', a) − Q(s, a)| under this actor's network."""
+        """(K,) |R + discount · max_a Q(s', a) − Q(s, a)| under this actor's network (the max over the moves
+        the shield allows in s', when it is on)."""
         if len(t) == 0:
             return np.zeros(0)
         now = {"matrices": t.matrices, "position": t.position, "grids": t.grids}
@@ -151,7 +155,9 @@ class Actor:
         with torch.inference_mode():
             q = self.net(*(torch.from_numpy(now[k].astype(np.float32)) for k in self.inputs))
             q_sa = q.gather(1, torch.from_numpy(t.action)[:, None]).squeeze(1)
-            q_next = self.net(*(torch.from_numpy(nxt[k].astype(np.float32)) for k in self.inputs)).max(dim=1).values
+            q_next = self.net(*(torch.from_numpy(nxt[k].astype(np.float32)) for k in self.inputs))
+            q_next = shielded(q_next, None if t.next_allowed is None else torch.from_numpy(t.next_allowed))
+            q_next = q_next.max(dim=1).values
             td = torch.from_numpy(t.reward) + torch.from_numpy(t.discount) * q_next - q_sa
         return td.abs().numpy().astype(np.float64)
 
