@@ -29,7 +29,7 @@ def main(argv: list[str] | None = None, prog: str = "aerolidar export") -> int:
 
 
 def _run(args, cfg) -> int:
-    from mission.decision.runtimes import PolicyLoadError, load_policy
+    from mission.decision.runtimes import PolicyLoadError, example_observation, load_policy
     from policy.files import DQNPolicy, PolicyFileError, check_spec, export_policy, read_spec
     src = pathlib.Path(args.policy)
     if src.is_dir():
@@ -45,13 +45,13 @@ def _run(args, cfg) -> int:
         exported = {kind: load_policy(str(files[kind]), run_cfg) for kind in ("onnx", "torchscript") if kind in files}
     except (PolicyFileError, PolicyLoadError) as e:
         raise CommandError(str(e), status=2) from None
-    n, m = original.spec["observation"]["matrices"][1:]
     rng = np.random.default_rng(0)
     for _ in range(100):
-        obs = {"matrices": rng.random((2, n, m), dtype=np.float32), "position": rng.normal(0, 30, 3).astype(np.float32)}
+        obs = example_observation(run_cfg, rng)              # the policy's own observation (grids for an explorer)
         q = original.q_values(obs)
+        tol = 1e-5 * max(1.0, float(np.abs(q).max()))     # float32 rounding grows with the largest Q-value
         for kind, pol in exported.items():
-            if not np.allclose(pol.q_values(obs), q, atol=1e-5) or pol.act(obs) != original.act(obs):
+            if not np.allclose(pol.q_values(obs), q, rtol=0.0, atol=tol) or pol.act(obs) != original.act(obs):
                 raise CommandError(f"export {files[kind]} does not reproduce {src}'s Q-values")
     for kind in ("onnx", "torchscript"):
         if kind in files:

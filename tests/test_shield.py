@@ -252,3 +252,17 @@ def test_the_td_target_maximises_over_the_moves_the_shield_allows_in_s_next(tiny
             a_star = ok[np.argmax(q2_online[i, ok])] if double else ok[np.argmax(q2[i, ok])]
             y = batch.reward[i] + batch.discount[i] * q2[i, a_star]
             assert td[i].item() == pytest.approx(y - q[i, batch.action[i]], rel=1e-5, abs=1e-5)
+
+
+def test_aerolidar_export_checks_an_explorer_policy_on_its_own_observation(tiny_config, tmp_path, capsys):
+    """`aerolidar export` compares the exports with the original on the policy's observation (grids included);
+    it crashed on an explorer policy (its check fed the paper's observation only)."""
+    pytest.importorskip("onnxruntime")
+    from policy.cli_export import main as export_main
+    from policy.files import save_policy
+    from policy.networks import make_network, spec_from_config
+    cfg = tiny_config(tmp_path, "explorer.enabled=true", "explorer.shield=true", "explorer.grid_cells=7",
+                      "explorer.coarse_factor=3")
+    save_policy(tmp_path / "ex", make_network(spec_from_config(cfg)), cfg)
+    assert export_main([str(tmp_path / "ex.pt"), "--out", str(tmp_path / "out")]) == 0
+    assert "wrote" in capsys.readouterr().out and (tmp_path / "out.onnx").is_file() and (tmp_path / "out.ts").is_file()
