@@ -15,6 +15,7 @@ the action set has −D) or falls back to the greedy policy.
 """
 from __future__ import annotations
 
+import pathlib
 from collections import deque
 
 import numpy as np
@@ -99,11 +100,15 @@ class FrontierPolicy:
 
 
 def make_policy(name: str, cfg: Config, seed: int | None = 0) -> Policy:
-    """``random``, ``greedy``, ``frontier``, ``nbv``, or a trained policy file (``NAME.pt``/``NAME.ts`` with ``NAME.json``)."""
+    """``random``, ``greedy``, ``frontier``, ``nbv``, or a trained policy file: ``NAME.pt``/``NAME.ts`` with
+    ``NAME.json``, or an exported ``NAME.json``/``NAME.onnx``/stem (run as the controller runs it)."""
+    from mission.decision.runtimes import load_policy
     if name == "frontier":
         return FrontierPolicy(cfg)
     if name in ("random", "greedy", "nbv"):
-        from mission.decision.runtimes import load_policy
         return load_policy(name, cfg, seed)
-    from policy.files import DQNPolicy
-    return DQNPolicy.load(name, cfg)
+    path = pathlib.Path(name)
+    if path.suffix in (".pt", ".ts") or path.with_suffix(".pt").is_file():
+        from policy.files import DQNPolicy
+        return DQNPolicy.load(path if path.suffix in (".pt", ".ts") else path.with_suffix(".pt"), cfg)
+    return load_policy(name, cfg, seed)

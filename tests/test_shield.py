@@ -208,6 +208,9 @@ def test_a_policy_file_brings_its_explorer_observation_to_a_config_without_it(ti
     obs, _ = env.reset(seed=1)
     assert obs["grids"].shape == (6, 7, 7) and pol.act(obs) in np.flatnonzero(obs["allowed"])
     env.close()
+    from policy.baselines import make_policy                 # evaluate --policy NAME.json: the exported files
+    for name in (str(stem) + ".json", str(stem)):
+        assert make_policy(name, cfg).act(obs) == pol.act(obs)
     assert observation_for("greedy", plain) == (plain, None)
     assert observation_for(str(stem), trained) == (trained, None)
     assert observation_for(str(tmp_path / "missing"), plain) == (plain, None)
