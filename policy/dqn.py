@@ -110,7 +110,7 @@ class Learner:
     def _warm_start(self, path: str, cfg: Config) -> None:
         """Load the weights of the saved policy ``path`` (``train.init_policy``) into the online network."""
         from policy.files import PolicyFileError, load_q_network
-        net, spec = load_q_network(path, cfg)
+        net, _ = load_q_network(path, cfg)
         if net.spec != self.spec:
             raise PolicyFileError(f"train.init_policy {path}: its network {net.spec} differs from this "
                                   f"config's {self.spec}")

@@ -50,6 +50,22 @@ def _wait_for(predicate, timeout_s, what):
         time.sleep(0.2)
 
 
+def _driver(run) -> subprocess.Popen:
+    """`aerolidar train` of the run folder's config, as its own process (the driver of the Ape-X run)."""
+    return subprocess.Popen([sys.executable, "-m", "aerolidar", "train", "--config", str(run / "config.yaml"),
+                             "--out", str(run), "--no-progress"],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+
+
+def _wait_for_driver(driver: subprocess.Popen, predicate, what: str, timeout_s: float = 90) -> None:
+    """Wait until ``predicate()``; fail at once, with its stderr, if the driver ends first."""
+    def check():
+        if driver.poll() is not None:
+            raise AssertionError(f"the driver ended early: {driver.stderr.read()[-2000:]}")
+        return predicate()
+    _wait_for(check, timeout_s, what)
+
+
 def _greedy_returns(cfg, net, seeds, epsilon, rng):
     """Returns of episodes from reset seeds ``seeds`` flown ε-greedily in ``net`` (ε = 1: random)."""
     from sim.env import LidarMappingEnv
@@ -149,15 +165,11 @@ def test_resume_after_the_driver_is_killed_continues_from_the_checkpoint(tmp_pat
     from policy.apex.trainer import train_distributed
     cfg, run = _run_folder(tmp_path, tiny_config, "train.total_steps=1000", "train.checkpoint_every_steps=100",
                            f"apex.address={cluster.address}", "apex.workers=2", "apex.actor_cpus=0.5")
-    driver = subprocess.Popen([sys.executable, "-m", "aerolidar", "train", "--config", str(run / "config.yaml"),
-                               "--out", str(run), "--no-progress"],
-                              stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    driver = _driver(run)
     try:
-        def checkpointed():
-            if driver.poll() is not None:
-                raise AssertionError(f"the driver ended early: {driver.stderr.read()[-2000:]}")
-            return (run / "checkpoint.pt").exists() and load_checkpoint(run / "checkpoint.pt")["counters"]["step"] >= 200
-        _wait_for(checkpointed, 90, "a checkpoint at >= 200 env steps")
+        _wait_for_driver(driver, lambda: (run / "checkpoint.pt").exists()
+                         and load_checkpoint(run / "checkpoint.pt")["counters"]["step"] >= 200,
+                         "a checkpoint at >= 200 env steps")
     finally:
         driver.send_signal(signal.SIGKILL)                                   # kill -9 the driver
         driver.wait(30)
@@ -177,16 +189,10 @@ def test_sigterm_stops_the_driver_like_ctrl_c_with_a_checkpoint(tmp_path, tiny_c
     final checkpoint of the steps taken since the last periodic one (Ray's own driver handler died with 15)."""
     cfg, run = _run_folder(tmp_path, tiny_config, "train.total_steps=100000", "train.checkpoint_every_steps=1000",
                            f"apex.address={cluster.address}", "apex.workers=2", "apex.actor_cpus=0.5")
-    driver = subprocess.Popen([sys.executable, "-m", "aerolidar", "train", "--config", str(run / "config.yaml"),
-                               "--out", str(run), "--no-progress"],
-                              stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    driver = _driver(run)
     try:
-        def trained():
-            if driver.poll() is not None:
-                raise AssertionError(f"the driver ended early: {driver.stderr.read()[-2000:]}")
-            rows = (run / "train.csv").exists() and _rows(run / "train.csv")
-            return bool(rows) and int(rows[-1]["step"]) >= 300
-        _wait_for(trained, 90, "300 env steps in train.csv")
+        _wait_for_driver(driver, lambda: (run / "train.csv").exists() and bool(rows := _rows(run / "train.csv"))
+                         and int(rows[-1]["step"]) >= 300, "300 env steps in train.csv")
         driver.send_signal(signal.SIGTERM)
         assert driver.wait(60) == 130, driver.stderr.read()[-2000:]
     finally:

@@ -77,6 +77,7 @@ def allowed_moves(map_, position_ned: np.ndarray, c_step_m: float, planar: bool,
     names, vectors = action_names(planar), action_vectors(planar)
     reach = c_step_m + LOOKAHEAD_M + CORRIDOR_M
     near = points_within(map_, pos, reach) if len(map_) else np.zeros((0, 3))
+    can_descend = seen_below(map_, pos)
     for corridor in (CORRIDOR_M, NARROW_CORRIDOR_M):
         room = np.full(len(names), -1.0)              # clearance of each move; −1: clipped or a blind descent
         for a, u in enumerate(vectors):
@@ -85,7 +86,7 @@ def allowed_moves(map_, position_ned: np.ndarray, c_step_m: float, planar: bool,
             altitude = -(pos[2] + c_step_m * u[2])
             if not min_altitude_m - 1e-6 <= altitude <= max_altitude_m + 1e-6:
                 continue
-            if u[2] > 0 and not seen_below(map_, pos):
+            if u[2] > 0 and not can_descend:
                 continue
             room[a] = clearance_m(near, pos, u, c_step_m, corridor)
         free = room == math.inf
