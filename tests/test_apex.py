@@ -88,14 +88,15 @@ def _greedy_returns(cfg, net, seeds, epsilon, rng):
 
 def test_local_run_with_two_actors_learns_the_tiny_config(tmp_path, tiny_config):
     """`aerolidar train --workers 2` starts its own local Ray; both actors feed one learner, which learns."""
-    cfg, run = _run_folder(tmp_path, tiny_config, "train.total_steps=400", "reward.alpha=0.1")
+    # 1,200 steps: with 400 an actor that Ray started late could finish no episode (seen once in CI)
+    cfg, run = _run_folder(tmp_path, tiny_config, "train.total_steps=1200", "reward.alpha=0.1")
     r = subprocess.run([sys.executable, "-m", "aerolidar", "train", "--config", str(run / "config.yaml"),
                         "--workers", "2", "--out", str(run), "--no-progress"],
                        capture_output=True, text=True, timeout=150)
     assert r.returncode == 0, r.stderr[-3000:]
     summary = json.loads((run / "summary.json").read_text())
     assert summary["trainer"] == "apex" and summary["workers"] == 2
-    assert summary["steps"] >= 400 and summary["gradient_steps"] > 20 and summary["weights_published"] >= 1
+    assert summary["steps"] >= 1200 and summary["gradient_steps"] > 20 and summary["weights_published"] >= 1
     episodes = _rows(run / "episodes.csv")
     assert {e["env"] for e in episodes} >= {"0", "4"}                       # both actors contributed (4 envs each)
     ladder = {f"{0.4 ** (1 + i):.4f}" for i in range(8)}                   # 2 × 4 envs: 0.4^1 … 0.4^8
