@@ -24,7 +24,7 @@ import torch
 
 from mission.actions import action_names
 from mission.config import Config
-from mission.decision.runtimes import PolicyLoadError, check_policy_spec
+from mission.decision.runtimes import PolicyLoadError, check_policy_spec, spec_path
 from mission.perception.shield import shielded_order
 from policy.networks import NetworkSpec, QNetwork, make_network, obs_to_tensors
 
@@ -79,11 +79,7 @@ def save_policy(stem: str | pathlib.Path, q_net: QNetwork, cfg: Config) -> pathl
 
 def read_spec(path: str | pathlib.Path) -> dict:
     """The JSON spec beside a policy file (``x.pt``, ``x.ts``, ``x.onnx``, ``x.json`` or the stem ``x``)."""
-    p = pathlib.Path(path)
-    if p.suffix == ".json":
-        js = p
-    else:
-        js = p.with_suffix(".json") if p.suffix in (".pt", ".ts", ".onnx") else pathlib.Path(str(p) + ".json")
+    js = spec_path(str(path))
     if not js.is_file():
         raise PolicyFileError(f"policy spec {js} not found (a policy is NAME.pt or NAME.ts with NAME.json beside it)")
     try:

@@ -42,6 +42,25 @@ def test_the_corridor_test_equals_a_per_point_reference():
     assert not corridor_blocked(np.zeros((0, 3)), pos, action_vectors(False)[0], C)
 
 
+def test_seen_below_equals_a_scan_of_every_point():
+    """The block-pruned column test against a per-point reference, on maps of many blocks (scan-like runs)."""
+    rng = np.random.default_rng(11)
+    for trial in range(30):
+        m = PointMap(0.2)
+        for _ in range(rng.integers(1, 12)):                 # each insert a spatially coherent cluster
+            centre = rng.uniform(-40, 40, 3) * [1, 1, 0.5]
+            m.insert(centre + rng.normal(0, rng.uniform(0.5, 8), size=(int(rng.integers(1, 700)), 3)))
+        pts = m.points
+        for _ in range(20):
+            pos = rng.uniform(-45, 45, 3) * [1, 1, 0.5]
+            if rng.random() < 0.5:                           # probe right above a map point, near the edge
+                y = pts[rng.integers(len(pts))]
+                pos = y + [rng.uniform(-2.1, 2.1), 0.0, -rng.uniform(0, 5)]
+            ref = any(y[2] > pos[2] and float(np.hypot(y[0] - pos[0], y[1] - pos[1])) <= 2.0 for y in pts)
+            assert seen_below(m, pos) == ref, (trial, pos)
+    assert not seen_below(PointMap(0.2), np.zeros(3))
+
+
 def test_walls_block_their_moves_and_a_blind_descent_is_refused():
     pos = [0.0, 0.0, -20.0]
     ground_far = [[40.0, 40.0, 0.0]]                                   # seen, but not under the vehicle

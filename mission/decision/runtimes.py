@@ -234,8 +234,7 @@ def observation_for(policy: str, cfg: Config) -> tuple[Config, str | None]:
     :func:`load_policy` to report."""
     if policy in BUILTIN or cfg.explorer.enabled:
         return cfg, None
-    path = pathlib.Path(policy)
-    path = path.with_suffix(".json") if path.suffix in (".pt", ".json", *RUNTIMES) else path.with_name(path.name + ".json")
+    path = spec_path(policy)
     try:
         meta = json.loads(path.read_text())
     except (OSError, ValueError):
@@ -307,6 +306,13 @@ def _first_line(e: Exception) -> str:
     return str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
 
 
+def spec_path(policy: str) -> pathlib.Path:
+    """The JSON spec of the policy named ``policy``: ``NAME.json`` for ``NAME``, ``NAME.json``, ``NAME.onnx``,
+    ``NAME.ts`` or ``NAME.pt`` (a training run's ``policy.pt`` has its ``policy.json`` beside it too)."""
+    path = pathlib.Path(policy)
+    return path.with_suffix(".json") if path.suffix in (".pt", ".json", *RUNTIMES) else path.with_name(path.name + ".json")
+
+
 def _resolve(spec: str) -> pathlib.Path:
     """The model file that ``spec`` (``NAME.onnx``, ``NAME.ts``, ``NAME.json`` or the stem ``NAME``) means."""
     path = pathlib.Path(spec)
@@ -317,7 +323,7 @@ def _resolve(spec: str) -> pathlib.Path:
     stem = path.with_suffix("") if path.suffix == ".json" else path
     found = [stem.with_name(stem.name + sfx) for sfx in RUNTIMES if stem.with_name(stem.name + sfx).is_file()]
     if not found:
-        if path.suffix == ".json" or stem.with_name(stem.name + ".json").is_file():
+        if path.suffix == ".json" or spec_path(spec).is_file():
             raise PolicyLoadError(f"policy {spec!r}: no exported model beside {stem.name}.json "
                                   f"(expected {stem.name}.onnx or {stem.name}.ts, made by `aerolidar export`)")
         raise PolicyLoadError(f"policy {spec!r}: not one of {', '.join(BUILTIN)} and not an exported "
@@ -384,7 +390,7 @@ def load_policy(spec: str, cfg: Config, seed: int | None = 0, torch_threads: int
         from mission.decision.nbv import NextBestViewPolicy
         return NextBestViewPolicy(cfg)
     path = _resolve(spec)
-    js = path.with_suffix(".json")
+    js = spec_path(str(path))
     if not js.is_file():
         raise PolicyLoadError(f"policy spec {js} not found (an exported policy is {path.name} with {js.name} beside it)")
     try:

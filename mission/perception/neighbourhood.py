@@ -51,3 +51,30 @@ def within_indices(map_: PointMap, position: np.ndarray, radius_m: float) -> np.
 def points_within(map_: PointMap, position: np.ndarray, radius_m: float) -> np.ndarray:
     """E_t: (K, 3) float64 points of O_t with ‖y − x‖ ≤ ``radius_m`` of ``position`` (3,), map order."""
     return map_._pts[within_indices(map_, position, radius_m)]
+
+
+def any_point_below(map_: PointMap, position: np.ndarray, lateral_m: float) -> bool:
+    """Whether O_t holds a point y below ``position`` x (3,), NED: y_down > x_down and
+    ``np.hypot(y_n − x_n, y_e − x_e) ≤ lateral_m`` (the column the vehicle would descend into).
+
+    Only the blocks whose box reaches below x within ``lateral_m`` of its vertical are read (the box gap is
+    compared with ``lateral_m`` inflated by 1e-6 relative, so no block holding a hit is skipped); the test on
+    their points is the brute-force one, so the answer is exact.
+    """
+    check_map(map_, "any_point_below")
+    pos = as_position(position)
+    n = len(map_)
+    if n == 0:
+        return False
+    boxes = map_._boxes[:blocks.n_blocks(n)]
+    gap_n = np.maximum(np.maximum(boxes[:, 0] - pos[0], pos[0] - boxes[:, 3]), 0.0)
+    gap_e = np.maximum(np.maximum(boxes[:, 1] - pos[1], pos[1] - boxes[:, 4]), 0.0)
+    reach = float(lateral_m) * (1 + 1e-6) + 1e-9
+    gap = np.hypot(gap_n, gap_e)
+    cand = np.flatnonzero((boxes[:, 5] > pos[2]) & (gap <= reach))
+    for b in cand[np.argsort(gap[cand], kind="stable")]:     # the blocks straight below first: most hit
+        pts = map_._pts[b * blocks.BLOCK:min((b + 1) * blocks.BLOCK, n)]
+        below = pts[:, 2] > pos[2]
+        if np.any(np.hypot(pts[below, 0] - pos[0], pts[below, 1] - pos[1]) <= lateral_m):
+            return True
+    return False

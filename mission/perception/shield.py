@@ -33,7 +33,7 @@ import math
 import numpy as np
 
 from mission.actions import action_names, action_vectors
-from mission.perception.neighbourhood import points_within
+from mission.perception.neighbourhood import any_point_below, points_within
 
 LOOKAHEAD_M = 2.0
 CORRIDOR_M = 2.0
@@ -60,13 +60,9 @@ def clearance_m(points_ned: np.ndarray, position_ned: np.ndarray, unit_ned: np.n
 
 
 def seen_below(map_, position_ned: np.ndarray, corridor_m: float = CORRIDOR_M) -> bool:
-    """Whether the map holds a point below ``position_ned`` (3,) within ``corridor_m`` of its vertical."""
-    if len(map_) == 0:
-        return False
-    pts = map_.points
-    below = pts[:, 2] > position_ned[2]
-    lateral = np.hypot(pts[below, 0] - position_ned[0], pts[below, 1] - position_ned[1])
-    return bool(np.any(lateral <= corridor_m))
+    """Whether the map holds a point below ``position_ned`` (3,) within ``corridor_m`` of its vertical
+    (:func:`mission.perception.neighbourhood.any_point_below`: reads only the blocks of that column)."""
+    return any_point_below(map_, position_ned, corridor_m)
 
 
 def allowed_moves(map_, position_ned: np.ndarray, c_step_m: float, planar: bool, min_altitude_m: float,
