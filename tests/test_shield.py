@@ -97,6 +97,21 @@ def test_altitude_limits_reversal_and_a_way_out_when_boxed_in():
     assert _allowed([], [0.0, 0.0, -5.0], None, lo=5.0, hi=5.0) == {"+N", "+E", "-N", "-E"}
 
 
+def test_a_loop_back_to_a_recent_start_is_refused_while_a_way_on_is_open():
+    """Seed 1000000's rectangle: the vehicle came round a 5 m square (S, W, N starts); going E would close it."""
+    from mission.perception.shield import LOOP_STEPS
+    under = [[0.0, 0.0, 0.0]]
+    pos = [0.0, 0.0, -20.0]
+    square = np.array([[0.0, C, -20.0], [-C, C, -20.0], [-C, 0.0, -20.0]])         # oldest first; last: south
+    assert _allowed(under, pos, square) == {"+N", "-E", "+D", "-D"}               # no +E (loop), no -N (reversal)
+    old = np.vstack([[[0.0, C, -20.0]], np.tile([[50.0, 50.0, -20.0]], (LOOP_STEPS, 1)), square[1:]])
+    assert "+E" in _allowed(under, pos, old)                                      # that start is over LOOP_STEPS ago
+    # only loops left: they are allowed, the reversal still not while a loop is open
+    walls = under + [[6.0, 0.0, -20.0], [0.0, 0.0, -26.0], [0.0, 0.0, -14.0], [0.0, -6.0, -20.0]]
+    assert _allowed(walls, pos, square) == {"+E"}
+    assert _allowed(walls, pos, square[-1:]) == {"+E"}                            # (3,)-like: the last start only
+
+
 def test_shielded_order_puts_the_allowed_moves_first_by_q():
     q = np.array([5.0, 1.0, 3.0, 4.0, 3.0, 0.0, 9.0])
     allowed = np.array([0, 1, 1, 0, 1, 1, 0], np.float32)
@@ -112,17 +127,19 @@ def _shield_env(tiny_config, tmp_path, *extra):
 
 def test_the_env_observation_carries_the_shield_the_controller_would_compute(tiny_config, tmp_path):
     """Every step's obs["allowed"] is in the observation space and equals allowed_moves over the env's own map,
-    position and previous position; a random walk among the allowed moves never collides in the tiny room."""
+    position and the starts of its last LOOP_STEPS steps; a random walk among the allowed moves never collides in
+    the tiny room."""
+    from mission.perception.shield import LOOP_STEPS
     cfg, env = _shield_env(tiny_config, tmp_path)
     m = cfg.mdp
     obs, info = env.reset(seed=11)
     rng = np.random.default_rng(0)
-    base, previous = env.unwrapped, None
+    base, starts = env.unwrapped, []
     for _ in range(m.max_steps):
         want = allowed_moves(base.point_map, np.asarray(info["position_ned"]), m.c_step_m, m.planar,
-                             m.min_altitude_m, m.max_altitude_m, previous)
+                             m.min_altitude_m, m.max_altitude_m, np.array(starts[-LOOP_STEPS:]).reshape(-1, 3))
         assert env.observation_space.contains(obs) and np.array_equal(obs["allowed"], want)
-        previous = np.asarray(info["position_ned"]).copy()
+        starts.append(np.asarray(info["position_ned"]).copy())
         a = int(rng.choice(np.flatnonzero(obs["allowed"])))
         obs, r, term, trunc, info = env.step(a)
         assert not info["collision"]

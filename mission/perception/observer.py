@@ -20,6 +20,7 @@ from mission.config import Config
 from mission.perception.explorer import ExplorerState
 from mission.perception.observation import observe
 from mission.perception.reward import step_reward
+from mission.perception import shield
 from mission.perception.shield import allowed_moves
 
 
@@ -33,8 +34,8 @@ class Observer:
         self.explorer = ExplorerState(ex, self.origin_ned) if ex.enabled or ex.novelty_reward > 0 else None
         self.new_voxels = 0
         """Voxels first occupied by the last step's points (0 without explorer state)."""
-        self.previous_ned: np.ndarray | None = None
-        """Where the last step started (None before the first step): the move shield's reversal."""
+        self.recent_ned: list[np.ndarray] = []
+        """Where the last ``shield.LOOP_STEPS`` steps started, oldest first (the move shield's loops)."""
         self._last_ned: np.ndarray | None = None
 
     def first_scan(self, kept_ned: np.ndarray, position_ned: np.ndarray) -> None:
@@ -48,7 +49,9 @@ class Observer:
         return float(reward + self.cfg.explorer.novelty_reward * self.new_voxels)
 
     def _account(self, kept_ned: np.ndarray, position_ned: np.ndarray) -> None:
-        self.previous_ned, self._last_ned = self._last_ned, np.asarray(position_ned, np.float64).reshape(3).copy()
+        if self._last_ned is not None:
+            self.recent_ned = [*self.recent_ned, self._last_ned][-shield.LOOP_STEPS:]
+        self._last_ned = np.asarray(position_ned, np.float64).reshape(3).copy()
         if self.explorer is None:
             return
         self.new_voxels = self.explorer.add_points(kept_ned)
@@ -66,5 +69,5 @@ class Observer:
         if self.cfg.explorer.shield:
             m = self.cfg.mdp
             obs["allowed"] = allowed_moves(map_, pos, m.c_step_m, m.planar, m.min_altitude_m, m.max_altitude_m,
-                                           self.previous_ned)
+                                           np.array(self.recent_ned).reshape(-1, 3))
         return obs

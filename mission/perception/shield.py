@@ -13,9 +13,11 @@ controller compute the same mask. For each action a with unit NED displacement u
   the LIDAR has already looked into (from further away) and found free down to beyond the corridor;
 * a move is **clipped** when its target altitude −(x + C_step u_a)_down leaves
   [``mdp.min_altitude_m``, ``mdp.max_altitude_m``] (the env would clip it to a no-op);
-* a **reversal** (the move back to where the last step started, ``previous_ned``) is allowed only when no
-  other move is: a deterministic policy whose observation repeats would otherwise oscillate between two
-  cells forever, scanning what it has already scanned;
+* a **loop** (a move back to where one of the last ``LOOP_STEPS`` steps started, ``recent_ned``) is allowed
+  only when no other move is, and then the **reversal** (back to where the last step started) only when no
+  other move is either: a deterministic policy whose observation nearly repeats would otherwise circle
+  forever, scanning what it has already scanned (4 of 20 seeds oscillated between two cells before the
+  reversal rule; with it alone, a fine-tuned network flew an 8-step vertical rectangle on seed 1000000);
 * **a narrow way out**: when every move is blocked (e.g. a spawn in a gap between tree crowns) the same tests
   run with a corridor of ``NARROW_CORRIDOR_M`` (1 m, twice the vehicle's 0.5 m collision radius);
 * **boxed in** (blocked even so): the moves whose corridor's nearest point lies furthest ahead are allowed
@@ -38,6 +40,7 @@ from mission.perception.neighbourhood import any_point_below, points_within
 LOOKAHEAD_M = 2.0
 CORRIDOR_M = 2.0
 NARROW_CORRIDOR_M = 1.0
+LOOP_STEPS = 16              # step starts a move may not return to while another move is open
 
 
 def corridor_blocked(points_ned: np.ndarray, position_ned: np.ndarray, unit_ned: np.ndarray, c_step_m: float,
@@ -66,9 +69,10 @@ def seen_below(map_, position_ned: np.ndarray, corridor_m: float = CORRIDOR_M) -
 
 
 def allowed_moves(map_, position_ned: np.ndarray, c_step_m: float, planar: bool, min_altitude_m: float,
-                  max_altitude_m: float, previous_ned: np.ndarray | None = None) -> np.ndarray:
-    """(A,) float32: 1 for the actions the shield allows at ``position_ned`` (3,) over the map, the last step
-    having started at ``previous_ned`` (3,) (None: the first decision) (module docstring)."""
+                  max_altitude_m: float, recent_ned: np.ndarray | None = None) -> np.ndarray:
+    """(A,) float32: 1 for the actions the shield allows at ``position_ned`` (3,) over the map, the last steps
+    having started at ``recent_ned`` ((R, 3), oldest first, the last step's start last; or (3,): that start
+    alone; None or empty: the first decision) (module docstring)."""
     pos = np.asarray(position_ned, np.float64).reshape(3)
     names, vectors = action_names(planar), action_vectors(planar)
     reach = c_step_m + LOOKAHEAD_M + CORRIDOR_M
@@ -88,10 +92,16 @@ def allowed_moves(map_, position_ned: np.ndarray, c_step_m: float, planar: bool,
         free = room == math.inf
         if free.any():
             break
-    if previous_ned is not None:
-        back = np.linalg.norm(pos + c_step_m * vectors - np.asarray(previous_ned, np.float64), axis=1) < 0.5 * c_step_m
-        if (free & ~back).any():
-            free &= ~back
+    recent = np.zeros((0, 3)) if recent_ned is None else np.asarray(recent_ned, np.float64).reshape(-1, 3)
+    if len(recent):
+        to = pos + c_step_m * vectors                 # (A, 3) each move's target
+        near = 0.5 * c_step_m
+        back = np.linalg.norm(to - recent[-1], axis=1) < near
+        loop = (np.linalg.norm(to[:, None] - recent[None, -LOOP_STEPS:], axis=2) < near).any(axis=1)
+        for refused in (loop, back):                  # no loop if there is a way on, else no reversal
+            if (free & ~refused).any():
+                free &= ~refused
+                break
     if not free.any() and room.max() >= 0:            # boxed in: the way out with the most room
         free = room == room.max()
     if not free.any():
