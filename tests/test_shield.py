@@ -98,7 +98,7 @@ def test_altitude_limits_reversal_and_a_way_out_when_boxed_in():
 
 
 def test_a_loop_back_to_a_recent_start_is_refused_while_a_way_on_is_open():
-    """Seed 1000000's rectangle: the vehicle came round a 5 m square (S, W, N starts); going E would close it."""
+    """Seed 1000000's kind of loop: the vehicle flew −N, −E, +N round three sides of a 5 m square; +E would close it."""
     from mission.perception.shield import LOOP_STEPS
     under = [[0.0, 0.0, 0.0]]
     pos = [0.0, 0.0, -20.0]

@@ -17,10 +17,10 @@ from __future__ import annotations
 import numpy as np
 
 from mission.config import Config
+from mission.perception import shield
 from mission.perception.explorer import ExplorerState
 from mission.perception.observation import observe
 from mission.perception.reward import step_reward
-from mission.perception import shield
 from mission.perception.shield import allowed_moves
 
 
