@@ -20,10 +20,10 @@ listen on its GCS stream (``udpin:127.0.0.1:14550``) or any other MAVLink port i
   once it has GPS time, from the host clock before), ``sensor`` (free-running: counts from the
   sensor's power-up, ``sensor_uptime_s`` when the stand-in starts, and wraps each hour) or ``sim``
   (the simulator's convention: boot time mod 1 h). A GPS-synced sensor's stamps never jump: UTC − boot
-  is estimated as the least of the last 10 SYSTEM_TIME values (``time_boot_ms`` is truncated, so the
-  least is nearest the truth), and the offset applied to the stamps slews toward it at most
-  ``MAX_SLEW`` (2 %) -- PX4 v1.18's SIH SITL at speed 1 runs its boot clock 0.6 % slow of UTC, and
-  stepping the offset by each second's 6 ms broke the stamps' continuity with the spin.
+  is estimated from the last 10 SYSTEM_TIME values at their drift rate (:class:`mission.lidar.clock.UtcOffset`:
+  PX4 v1.18's SIH SITL at speed 1 runs its boot clock 0.6 % slow of UTC on a quiet host, 20 % on a loaded
+  one), and the offset applied to the stamps follows it at that rate plus at most ``MAX_SLEW`` (2 %):
+  stepping the offset by each second's drift broke the stamps' continuity with the spin.
 * The head spins on the autopilot's clock (``time_boot_ms`` of the telemetry, least-delayed samples, at
   the measured rate), so a SITL at ``--speedup 3`` gets three rotations per wall rotation, as its own
   sensors would. Packets flow from the first telemetry message on; before the first
@@ -48,7 +48,7 @@ from typing import Optional
 import numpy as np
 
 from mission.config import Config
-from mission.lidar.clock import BootClock
+from mission.lidar.clock import BootClock, UtcOffset
 from mission.lidar.pose_buffer import NoPoseError, PoseBuffer
 from sim.lidar import LidarSim
 from sim.velodyne_tx import SENSOR_CLOCKS, LidarStream, SensorClock
@@ -60,15 +60,17 @@ CATCH_UP_ROTATIONS = 30      # a real sensor never stops firing: after a stall o
                              # every sequence is still cast and sent, up to 3 s of sensor time
 
 
-def slewed_offset(applied: Optional[tuple[float, float]], target_s: float, boot_s: float) -> tuple[float, float]:
+def slewed_offset(applied: Optional[tuple[float, float]], target_s: float, boot_s: float,
+                  rate: float = 0.0) -> tuple[float, float]:
     """``(offset s, boot s)``: the stamps' offset ``applied`` = (offset, boot time it was set at) moved toward
-    ``target_s`` by at most MAX_SLEW × the boot time since, at boot time ``boot_s``. Nothing applied yet, or
-    a jump of over 1 s (a new UTC source, a reboot), takes the target; the boot-time estimate stepping back a
-    little moves nothing."""
+    ``target_s`` by at most (MAX_SLEW + |``rate``|) × the boot time since, at boot time ``boot_s``. ``rate``:
+    the drift of the target (UTC − boot, s per boot s: a loaded SITL's boot clock runs up to 20 % slow of its
+    UTC), which the offset follows on top of the slew. Nothing applied yet, or a jump of over 1 s (a new UTC
+    source, a reboot), takes the target; the boot-time estimate stepping back a little moves nothing."""
     if applied is None or abs(target_s - applied[0]) > 1.0 or boot_s < applied[1] - 1.0:
         return target_s, boot_s
     offset, at = applied
-    step = MAX_SLEW * max(0.0, boot_s - at)
+    step = (MAX_SLEW + abs(rate)) * max(0.0, boot_s - at)
     return offset + min(max(target_s - offset, -step), step), max(at, boot_s)
 
 
@@ -124,8 +126,8 @@ class StandInVelodyne:
         self.poses = PoseBuffer()
         self._samples: list[tuple[float, float]] = []
         self.boot = BootClock(lambda: self._samples[-64:])
-        self._utc_minus_boot: Optional[float] = None
-        self._utc_seen: list[float] = []
+        self._utc = UtcOffset()                  # the autopilot's UTC − boot from its SYSTEM_TIME samples
+        self._utc_lock = threading.Lock()
         self.utc_source = ""
         self._applied: Optional[tuple[float, float]] = None    # (offset s, boot time s it was applied at)
         self._boot_at_start: Optional[float] = None
@@ -195,8 +197,8 @@ class StandInVelodyne:
             t = msg.time_boot_ms * 1e-3
             if kind == "SYSTEM_TIME":
                 if msg.time_unix_usec > 0:                # time_boot_ms is truncated: UTC − boot ≥ the truth
-                    self._utc_seen = [*self._utc_seen[-9:], msg.time_unix_usec * 1e-6 - t]
-                    self._utc_minus_boot = min(self._utc_seen)     # the target the stamps' offset slews to
+                    with self._utc_lock:                  # the target the stamps' offset slews to
+                        self._utc.add(t, msg.time_unix_usec * 1e-6 - t)
                 continue
             self._samples.append((arrival, t))
             del self._samples[:-256]
@@ -227,14 +229,20 @@ class StandInVelodyne:
             return SensorClock()
         if self.clock == "sensor":                       # uptime at boot 0 = uptime now − boot now
             return SensorClock("sensor", round(self.sensor_uptime_s - self._boot_at_start, 6))
-        if self._utc_minus_boot is not None:
+        with self._utc_lock:
+            target, rate = self._utc.at(boot_now), self._utc.rate
+        if target is not None:
             self.utc_source = "SYSTEM_TIME"
-            target = self._utc_minus_boot
         else:
             self.utc_source = "host clock"
-            target = time.time() - boot_now
-        self._applied = slewed_offset(self._applied, target, boot_now)
-        return SensorClock("gps", round(self._applied[0], 6))
+            target, rate = time.time() - boot_now, 0.0
+        before, self._applied = self._applied, slewed_offset(self._applied, target, boot_now, rate)
+        offset, at = self._applied
+        move = 0.0                                       # the offset's change per boot s since the last tick:
+        if before is not None and at > before[1]:        # packets cast now for firings since then get the
+            step = (offset - before[0]) / (at - before[1])   # offset of their own firing time (no step)
+            move = step if abs(step) <= MAX_SLEW + abs(rate) + 1e-9 else 0.0     # not across a jump
+        return SensorClock("gps", round(offset, 6), move, at)
 
     def _tx(self) -> None:
         while not self._stop.wait(0.002):

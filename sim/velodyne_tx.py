@@ -54,16 +54,22 @@ SENSOR_CLOCKS = ("sim", "gps", "sensor")
 class SensorClock:
     """How a simulated sensor stamps its packets: ``kind`` (one of :data:`SENSOR_CLOCKS`) and
     ``offset_s``, the stamp clock minus the firing (sim / boot) clock: 0 (sim), UTC at boot (gps), the
-    sensor's uptime at boot (sensor). Stamps are ``(t + offset_s) mod 3600`` s in µs."""
+    sensor's uptime at boot (sensor). Stamps are ``(t + offset_s + rate_s_per_s · (t − at_s)) mod 3600`` s
+    in µs: ``rate_s_per_s`` lets the offset move continuously with the firing time (a GPS-synced sensor on a
+    SITL whose boot clock runs slow of its UTC), so packets cast in one go after a stall are stamped as
+    each was fired."""
     kind: str = "sim"
     offset_s: float = 0.0
+    rate_s_per_s: float = 0.0
+    at_s: float = 0.0
 
     def __post_init__(self) -> None:
         if self.kind not in SENSOR_CLOCKS:
             raise EncodeError(f"sensor clock must be one of {', '.join(SENSOR_CLOCKS)}, got {self.kind!r}")
-        if not math.isfinite(self.offset_s):
-            raise EncodeError(f"sensor clock offset must be finite, got {self.offset_s}")
-        if self.kind == "sim" and self.offset_s != 0.0:
+        if not (math.isfinite(self.offset_s) and math.isfinite(self.rate_s_per_s) and math.isfinite(self.at_s)):
+            raise EncodeError(f"sensor clock offset must be finite, got {self.offset_s} "
+                              f"(rate {self.rate_s_per_s} at {self.at_s})")
+        if self.kind == "sim" and (self.offset_s != 0.0 or self.rate_s_per_s != 0.0):
             raise EncodeError(f"the sim clock has no offset, got {self.offset_s}")
 
     @staticmethod
@@ -74,7 +80,9 @@ class SensorClock:
 
     def stamp_s(self, t_s):
         """Seconds past the hour of the stamp for firing time(s) ``t_s`` (exact in µs for offsets in whole µs)."""
-        return (np.asarray(t_s, dtype=np.float64) + self.offset_s % 3600.0) % 3600.0
+        t = np.asarray(t_s, dtype=np.float64)
+        drift = self.rate_s_per_s * (t - self.at_s) if self.rate_s_per_s else 0.0
+        return (t + self.offset_s % 3600.0 + drift) % 3600.0
 
 
 class EncodedPacket(NamedTuple):

@@ -86,10 +86,10 @@ def test_fly_px4_sitl_with_a_gps_synced_velodyne(px4_sitl_instance, tmp_path, ca
     assert code == 0, log[-3000:]
     s = json.loads((out / "summary.json").read_text())
     assert s["steps"] == 3 and s["autopilot"] == "px4", s
-    # Nearly every packet is admitted. On 2026-12-17 the same code saw 0 refused at 04:30 UTC and 3-15
-    # azimuth refusals (of ~45,000 packets) at 07:40 UTC, cause not yet found (the stand-in's slewed GPS
-    # stamps against PX4 SIH's clock are the suspect). A datagram the kernel dropped on a loaded machine breaks
-    # a rotation. Either marks the flight degraded, as it should; neither may touch more than 0.1 % of packets.
+    # Nearly every packet is admitted. PX4 SIH's boot clock runs slow of its UTC, 0.6 % on a quiet host and up
+    # to 20 % on a loaded one (a CI run of 2026-12-17: 16,194 of 39,078 refused, before UtcOffset, the stand-in's
+    # drift-following stamps and the measured spin). A datagram the kernel drops on a loaded machine still
+    # breaks a rotation. Either marks the flight degraded, as it should; neither may touch more than 0.1 %.
     lidar = s["lidar"]
     assert lidar["rejected_total"] <= 1e-3 * lidar["packets"], lidar["rejected"]
     assert lidar["rejected_total"] == lidar["rejected"]["azimuth"] + lidar["rejected"]["duplicate"], lidar["rejected"]

@@ -119,3 +119,81 @@ def test_the_stand_ins_gps_offset_slews_and_never_jumps():
     assert offsets[-1] == pytest.approx(100.0 + 0.006 * 8.0 + 0.05, abs=1e-9)   # caught up with a 50 ms step
     assert slewed_offset(applied, applied[0] + 0.01, applied[1] - 0.5) == (applied[0], applied[1])   # back: still
     assert slewed_offset(applied, applied[0] + 2.0, applied[1] + 0.002)[0] == applied[0] + 2.0       # a new source
+
+
+def _loaded_sitl_system_time(n: int, drift: float = 0.2, u0: float = 1797500000.0):
+    """SYSTEM_TIME of a loaded SITL, 1 Hz of boot time: UTC − boot = u0 + drift · boot (its boot clock runs
+    slow of the host's UTC), ``time_boot_ms`` truncated to the ms as PX4 sends it. (boot s, u s) pairs and the
+    true u(boot)."""
+    def truth(b):
+        return u0 + drift * b
+    out = []
+    for k in range(n):
+        b_true = 1.0 + k + 0.0003 * k                       # not on the ms grid
+        b_ms = np.floor(b_true * 1e3) / 1e3
+        unix = b_true + truth(b_true)
+        out.append((b_ms, unix - b_ms))
+    return out, truth
+
+
+def test_utc_offset_follows_a_loaded_sitls_drifting_clock_to_the_ms():
+    """PX4 SIH under load: UTC − boot grows 0.2 s per boot second. The least of the last 10 samples (the
+    estimator before 2026-12-17) lagged 1.8 s and the controller refused every packet as 2 s early; carried at
+    the fitted drift, the estimate is within the 1 ms truncation between and after samples."""
+    from mission.lidar.clock import UtcOffset
+    samples, truth = _loaded_sitl_system_time(30)
+    est = UtcOffset()
+    for b, u in samples:
+        est.add(b, u)
+        for x in (b, b + 0.37, b + 0.99) if b > 1.5 else (b,):              # one sample: no drift known yet
+            assert abs(est.at(x) - truth(x)) < 1.5e-3
+    assert est.rate == pytest.approx(0.2, abs=1e-3)
+    assert min(u for _, u in samples[-10:]) - truth(samples[-1][0]) < -1.7      # the old estimate's lag
+    flat = UtcOffset()
+    for b, u in [(1.0, 5.0004), (2.0, 5.0001), (3.0, 5.0009)]:                  # no drift: the least sample
+        flat.add(b, u)
+    assert flat.at(10.0) == pytest.approx(5.0001 + flat.rate * (10.0 - 2.0)) and abs(flat.rate) < 1e-3
+    flat.add(4.0, 50.0)                                                         # a new UTC source: afresh
+    assert flat.at(4.5) == 50.0 and flat.rate == 0.0
+    assert UtcOffset().at(1.0) is None
+
+
+def test_the_stand_ins_gps_offset_follows_a_loaded_sitls_drift_without_a_jump():
+    """At 0.2 s per s of drift the 2 % slew fell behind by 1 s in 6 s and then stepped (the azimuth refusals
+    of the PX4 SITL flight); with the drift rate added it tracks the target with no step."""
+    from mission.lidar.clock import UtcOffset
+    from sim.velodyne_standin import MAX_SLEW, slewed_offset
+    samples, truth = _loaded_sitl_system_time(40)
+    est, applied, offsets = UtcOffset(), None, []
+    for k in range(1, 19001):                                  # 38 s of 2 ms ticks
+        boot = 1.0 + 0.002 * k
+        while samples and samples[0][0] <= boot:
+            est.add(*samples.pop(0))
+        applied = slewed_offset(applied, est.at(boot), boot, est.rate)
+        offsets.append(applied[0] - truth(boot))
+    err = np.array(offsets)
+    assert np.all(np.abs(np.diff(err)) <= (MAX_SLEW + 0.21) * 0.002)          # continuous
+    assert np.abs(err[7000:]).max() < 2e-3              # on UTC from boot 15 s (the first 0.2 s gap closes at 2 %/s)
+
+
+def test_packets_cast_after_a_stall_are_stamped_at_their_own_firing_time():
+    """The stand-in casts every sequence it missed in one go after a stall of its thread (a loaded host). Its
+    stamps' offset moved meanwhile; stamped with the new offset, the first packet after the stall stepped by
+    the offset's change (0.2 s of stall at 5 %/s: 10 ms, 3,600 × 0.01° of azimuth) and the controller refused it.
+    The clock of each tick carries the offset's move since the last one, so the stamps run on without a step."""
+    import threading
+    import types
+    from mission.lidar.clock import UtcOffset
+    from sim.velodyne_standin import StandInVelodyne
+    samples, _ = _loaded_sitl_system_time(40, drift=0.05)
+    me = types.SimpleNamespace(clock="gps", _utc=UtcOffset(), _utc_lock=threading.Lock(), _applied=None,
+                               utc_source="")
+    for b, u in samples[:6]:
+        me._utc.add(b, u)
+    ticks = [6.0 + 0.002 * k for k in range(200)] + [6.6 + 0.002 * k for k in range(50)]   # a 0.2 s stall
+    clocks = [StandInVelodyne._sensor_clock(me, b) for b in ticks]
+    for (b0, c0), (b1, c1) in zip(zip(ticks, clocks), zip(ticks[1:], clocks[1:])):
+        fired = np.linspace(b0, b1, 5)[1:]                    # the firings cast at tick b1, with c1
+        stamps = np.concatenate([[c0.stamp_s(b0)], c1.stamp_s(fired)])
+        rate = np.diff(stamps) / np.diff(np.concatenate([[b0], fired]))
+        assert np.all(np.abs(rate - 1.0) <= 0.08), (b0, b1, rate)    # stamps advance with the firings (±8 %)

@@ -258,3 +258,28 @@ def test_bench_lidar_times_every_scan_case_and_both_packet_models():
     assert fig["scan"]["default"]["points_per_scan"] == 28800 and fig["scan"]["paper-like"]["points_per_scan"] == 10000
     assert [fig["packets"][m]["packets_per_rotation"] for m in ("vlp16", "vlp32c")] == [75, 150]
     assert all(v > 0 for row in fig["scan"].values() for k, v in row.items() if k.endswith("_ms"))
+
+
+def test_the_azimuth_check_measures_the_spin_on_the_stamp_line(room):
+    """A GPS-synced sensor on a loaded SITL: its stamps (the autopilot's UTC) run 20 % faster than its head
+    turns (on the SITL's boot clock). Across gaps of 3 lost packets a fixed spin rate puts the azimuth 2° + 5 %
+    off, and every packet after a gap was refused; the rate measured between neighbours admits them all, and
+    a packet 90° off where the spin puts it is still refused."""
+    from mission.lidar.clock import LidarClock
+    from mission.lidar.ingress import Ingress
+    template = bytearray(_good_packet(room))
+    period, spin, block_step = 24 * 55.296e-6, 360000.0, 2 * 55.296e-6 * 360000.0
+
+    def packet(k: int, az_offset: float = 0.0) -> bytes:
+        data = bytearray(template)
+        a0 = k * period * spin + az_offset
+        for b in range(12):
+            data[100 * b + 2:100 * b + 4] = int(round(a0 + b * block_step) % 36000).to_bytes(2, "little")
+        data[1200:1204] = int(round(k * period * 1.2 * 1e6)).to_bytes(4, "little")
+        return bytes(data)
+
+    ingress = Ingress(LidarClock("sim"), block_step, spin)
+    admitted = [ingress.admit(packet(k), None, 0.0) is not None for k in range(400) if k < 40 or k % 4 == 0]
+    assert all(admitted) and ingress.counters.rejected["azimuth"] == 0, ingress.counters.rejected
+    assert ingress.spin_measured == pytest.approx(spin / 1.2, rel=0.01)
+    assert ingress.admit(packet(400, 9000.0), None, 0.0) is None and ingress.counters.rejected["azimuth"] == 1

@@ -149,6 +149,53 @@ class BootClock:
         return 1.0 if fit is None else fit[1]
 
 
+class UtcOffset:
+    """The autopilot's UTC − boot (s) at any boot time, from its SYSTEM_TIME samples (boot s, UTC − boot s).
+
+    Two things move a sample off the truth. ``time_boot_ms`` is truncated to the ms, so a sample's UTC −
+    boot is ≥ the truth by < 1 ms. And a SITL's boot clock is its simulation's, its UTC the host's: PX4
+    v1.18 SIH at speed 1 runs its boot clock 0.6 % slow of UTC on a quiet host and 20 % slow on a loaded
+    one, so UTC − boot drifts by up to 0.2 s per boot second (a real autopilot's crystal: ppm). The estimate
+    at boot time x is the least of the last ``n`` samples, each carried to x at the drift rate r fitted
+    over them (least squares of u on b)::
+
+        u(x) = min_i (u_i + r (x − b_i))
+
+    With r = 0 this is the least of the last few samples. A sample more than ``JUMP_S`` off the estimate (a
+    new UTC source, a reboot) starts afresh from it.
+    """
+
+    JUMP_S = 1.0
+
+    def __init__(self, n: int = 10):
+        self._s: collections.deque[tuple[float, float]] = collections.deque(maxlen=n)
+
+    def add(self, boot_s: float, u_s: float) -> None:
+        """One SYSTEM_TIME sample (its ``time_boot_ms`` in s, its UTC − boot in s); a repeat is ignored."""
+        b, u = float(boot_s), float(u_s)
+        if self._s and self._s[-1][0] == b:
+            return
+        if self._s and abs(u - self.at(b)) > self.JUMP_S:
+            self._s.clear()
+        self._s.append((b, u))
+
+    @property
+    def rate(self) -> float:
+        """dr(UTC − boot)/d(boot) over the samples (0 with fewer than 2 spanning 0.5 s)."""
+        s = np.asarray(self._s, dtype=np.float64).reshape(-1, 2)
+        if len(s) < 2 or s[-1, 0] - s[0, 0] < 0.5:
+            return 0.0
+        b = s[:, 0] - s[:, 0].mean()
+        return float((b * (s[:, 1] - s[:, 1].mean())).sum() / (b * b).sum())
+
+    def at(self, boot_s: float) -> Optional[float]:
+        """u(boot_s) (class doc); None before the first sample."""
+        if not self._s:
+            return None
+        r = self.rate
+        return min(u + r * (float(boot_s) - b) for b, u in self._s)
+
+
 @dataclass
 class ClockReport:
     """What :class:`LidarClock` found: ``kind``; ``offset_s`` boot − sensor time (sim 0; gps −(unix − boot)
@@ -181,9 +228,11 @@ class LidarClock:
     """Maps packet stamps to boot time for one stream (see the module doc).
 
     ``kind``: one of :data:`KINDS` or ``"auto"``. ``boot``: mono → boot (:class:`BootClock`, or None: the
-    ``sim`` kind needs none). ``unix_minus_boot()``: the autopilot's UTC − boot (s) from SYSTEM_TIME,
-    None without GPS time (then the host clock stands in). ``packet_s``: a packet's duration, block 0's
-    first firing to the end of its last (when it is sent; also the stamp step between two packets).
+    ``sim`` kind needs none). ``unix_minus_boot()``: the autopilot's newest SYSTEM_TIME as (its boot time s,
+    UTC − boot s), or UTC − boot alone (its boot time then taken as the packet's arrival), None without GPS
+    time (then the host clock stands in); :class:`UtcOffset` carries it to each packet's time.
+    ``packet_s``: a packet's duration, block 0's first firing to the end of its last (when it is sent; also
+    the stamp step between two packets).
 
     :meth:`boot_s` is the one call per packet: the packet's first firing on the boot clock, or None
     while ``auto`` has not decided (or no telemetry has come yet).
@@ -202,7 +251,8 @@ class LidarClock:
         self.reference_s = reference_s
         self.detected_after = 0                      # packets `auto` needed (0: not auto / not yet)
         self.utc_source = ""
-        self._utc: collections.deque[float] = collections.deque(maxlen=10)   # recent SYSTEM_TIME UTC − boot
+        self._utc = UtcOffset()                      # recent SYSTEM_TIME samples: UTC − boot at any boot time
+        self._utc_last = None                        # the last value unix_minus_boot() gave
         self._seen: list[tuple[float, float]] = []   # (stamp s past the hour, mono) while detecting
         self._delays: collections.deque[float] = collections.deque(maxlen=512)   # arrival − end, boot s
         self.spin_cdeg_s = float(spin_cdeg_s)
@@ -254,13 +304,14 @@ class LidarClock:
         return t
 
     def _unix_minus_boot(self, mono_s: float, boot_s: float) -> float:
-        u = self.unix_minus_boot()
-        if u is not None:
+        got = self.unix_minus_boot()
+        if got is not None:
             self.utc_source = "SYSTEM_TIME"
-            u = float(u)
-            if not self._utc or self._utc[-1] != u:  # a new SYSTEM_TIME: time_boot_ms is truncated to the ms,
-                self._utc.append(u)                  # so UTC − boot is ≥ the truth; the least of the last few
-            return min(self._utc)
+            if got != self._utc_last:                # a new SYSTEM_TIME
+                self._utc_last = got
+                b, u = got if isinstance(got, tuple) else (boot_s, got)
+                self._utc.add(b, u)
+            return self._utc.at(boot_s)
         self.utc_source = "host clock"
         return (time.time() - time.monotonic() + mono_s) - boot_s
 

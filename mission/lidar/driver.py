@@ -137,9 +137,10 @@ class LidarDriver:
 
     ``lidar``: the config section (time source, pinned source, missing-packet fraction, reorder window,
     range limits; default :class:`LidarConfig`'s, with a strict assembler). ``boot_samples()`` returns
-    recent (monotonic arrival, boot s) telemetry samples and ``unix_minus_boot()`` the autopilot's UTC −
-    boot (SYSTEM_TIME), for the clocks of :mod:`mission.lidar.clock` (``MavLink.clock_samples`` and
-    ``lambda: link.state.unix_minus_boot_s``); without ``boot_samples`` the stamps are the simulator's.
+    recent (monotonic arrival, boot s) telemetry samples and ``unix_minus_boot()`` the autopilot's newest
+    SYSTEM_TIME as (boot s, UTC − boot s), for the clocks of :mod:`mission.lidar.clock`
+    (``MavLink.clock_samples`` and ``lambda: link.state.system_time``); without ``boot_samples`` the stamps
+    are the simulator's.
     """
 
     def __init__(self, address: str, pattern: BeamPattern, reference_s=lambda: None, queue_len: int = 8, *,
@@ -214,7 +215,7 @@ class LidarDriver:
             return t if t > float("-inf") else None
         samples = link.clock_samples if hasattr(link, "clock_samples") else (lambda: list(link._clock))
         return cls(address, pattern, newest_pose_s, queue_len, lidar=lidar, boot_samples=samples,
-                   unix_minus_boot=lambda: getattr(link.state, "unix_minus_boot_s", None))
+                   unix_minus_boot=lambda: getattr(link.state, "system_time", None))
 
     # ------------------------------------------------------------------ receiver thread
     def _recv(self) -> tuple[bytes, tuple, float]:

@@ -11,7 +11,10 @@ one reason:
   configured spin rate ± 50 %, all steps within 4 units + 10 % of each other), or the packet's first
   azimuth is not where the last admitted packet's azimuth and the spin rate put it at its stamp (the
   sensor's own time line; ± 2° + 5 %; after a gap of more than 0.25 s any consistent packet starts afresh, and three
-  mutually consistent rejected packets in a row re-synchronise: a sensor restart, not an attacker).
+  mutually consistent rejected packets in a row re-synchronise: a sensor restart, not an attacker). The spin
+  rate is the one measured on the stamp line between consecutive admitted packets (a running mean, within
+  ± 30 % of the configured one): a GPS-synced sensor on a SITL whose boot clock runs slow of its UTC (PX4
+  SIH on a loaded host: up to 20 %) turns fewer degrees per stamp second than it is set to.
 * ``time`` -- its time on the boot clock is more than 10 s before its arrival, or 2 s after it (a stamp
   from another clock or made up; the azimuth check catches the rest).
 * ``late`` / ``duplicate`` -- it came after the reorder window had given its place up, or twice.
@@ -105,6 +108,7 @@ class Ingress:
         self._ref: Optional[tuple[float, float]] = None       # last admitted (stamp s, first azimuth 0.01°)
         self._cand: Optional[tuple[float, float]] = None      # last rejected-for-azimuth, and its streak
         self._streak = 0
+        self.spin_measured = self.spin                        # 0.01° per stamp s, between admitted packets
 
     # ------------------------------------------------------------------ checks
     def _from_sensor(self, addr) -> bool:
@@ -127,9 +131,19 @@ class Ingress:
         dt = float(wrap_hour(t - ref[0]))
         if abs(dt) > RESYNC_GAP_S:
             return None
-        turn = self.spin * dt
+        turn = self.spin_measured * dt
         err = (a0 - ref[1] - turn + 18000.0) % 36000.0 - 18000.0
         return abs(err) <= 200.0 + 0.05 * abs(turn)
+
+    def _measure_spin(self, ref: tuple[float, float], t: float, a0: float) -> None:
+        """Fold the spin between the admitted packets ``ref`` and (``t``, ``a0``) into :attr:`spin_measured`
+        (neighbours only, 0.5-20 ms apart: the azimuth advance is then well under a turn)."""
+        dt = float(wrap_hour(t - ref[0]))
+        if not 5e-4 <= dt <= 0.02:
+            return
+        rate = ((a0 - ref[1]) % 36000.0) / dt
+        if 0.7 * self.spin <= rate <= 1.3 * self.spin:
+            self.spin_measured += 0.05 * (rate - self.spin_measured)
 
     def admit(self, data, addr, arrival_mono_s: float) -> Optional[tuple[bytes, float]]:
         """(bytes stamped on the boot clock, the packet's time on the sensor's own time line: its stamp, or
@@ -174,6 +188,8 @@ class Ingress:
         ok = True if ref is None else self._continues(ref, t, a0)
         if ok is None or ok:                             # None: after a gap, start afresh from this packet
             if ref is None or ok is None or float(wrap_hour(t - ref[0])) >= 0:
+                if ok and ref is not None:
+                    self._measure_spin(ref, t, a0)
                 self._ref = (t, a0)
             self._cand, self._streak = None, 0
             return True
