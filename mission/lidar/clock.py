@@ -169,6 +169,8 @@ class UtcOffset:
 
     def __init__(self, n: int = 10):
         self._s: collections.deque[tuple[float, float]] = collections.deque(maxlen=n)
+        self.rate = 0.0
+        """d(UTC − boot)/d(boot) fitted over the samples (0 with fewer than 2 spanning 0.5 s)."""
 
     def add(self, boot_s: float, u_s: float) -> None:
         """One SYSTEM_TIME sample (its ``time_boot_ms`` in s, its UTC − boot in s); a repeat is ignored."""
@@ -178,15 +180,12 @@ class UtcOffset:
         if self._s and abs(u - self.at(b)) > self.JUMP_S:
             self._s.clear()
         self._s.append((b, u))
-
-    @property
-    def rate(self) -> float:
-        """dr(UTC − boot)/d(boot) over the samples (0 with fewer than 2 spanning 0.5 s)."""
-        s = np.asarray(self._s, dtype=np.float64).reshape(-1, 2)
+        s = np.asarray(self._s, dtype=np.float64)
         if len(s) < 2 or s[-1, 0] - s[0, 0] < 0.5:
-            return 0.0
-        b = s[:, 0] - s[:, 0].mean()
-        return float((b * (s[:, 1] - s[:, 1].mean())).sum() / (b * b).sum())
+            self.rate = 0.0
+        else:
+            d = s[:, 0] - s[:, 0].mean()
+            self.rate = float((d * (s[:, 1] - s[:, 1].mean())).sum() / (d * d).sum())
 
     def at(self, boot_s: float) -> Optional[float]:
         """u(boot_s) (class doc); None before the first sample."""
