@@ -9,8 +9,9 @@ stamped as a real sensor on a drone does: GPS-synced (µs past the UTC hour) or 
 power-up). The controller finds out which (``lidar.time_source: auto``), waits for what the autopilot
 says it lacks, arms in GUIDED, takes off, flies its steps, lands and disarms: exit 0.
 
-PX4 (speedup 1: SIH runs its boot clock 0.63 % slow of its UTC, and holds a setpoint 0.2-0.8 m loosely)
-must complete without a LIDAR packet refused and without a step waiting out ``fly.move_timeout_s``.
+PX4 (speedup 1: SIH runs its boot clock 0.6 % slow of its UTC on a quiet host, up to 20 % on a loaded one,
+and holds a setpoint 0.2-0.8 m loosely) must find the GPS sync, refuse at most 0.1 % of the LIDAR packets
+and reach every step without waiting out ``fly.move_timeout_s``.
 
 Each is skipped where its binary is absent. Ports: the allocator's instance i (MAVLink to 14540+i, the
 stand-in's link to 18570+i, LIDAR 2368+i) and SITL ``-I i`` for its internal ports.
@@ -95,5 +96,6 @@ def test_fly_px4_sitl_with_a_gps_synced_velodyne(px4_sitl_instance, tmp_path, ca
     assert lidar["rejected_total"] == lidar["rejected"]["azimuth"] + lidar["rejected"]["duplicate"], lidar["rejected"]
     assert s["status"] == "completed" or all("lost packets" in r or "rejected (azimuth" in r for r in s["degraded"]), s
     assert s["collisions"] == 0 and s["points"] > 1000
+    assert lidar["clock"]["kind"] == "gps", lidar["clock"]          # `auto` finds the stand-in's GPS sync
     assert "not reached in" not in log, log[-3000:]
     assert "landed and disarmed" in log

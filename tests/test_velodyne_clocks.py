@@ -197,3 +197,26 @@ def test_packets_cast_after_a_stall_are_stamped_at_their_own_firing_time():
         stamps = np.concatenate([[c0.stamp_s(b0)], c1.stamp_s(fired)])
         rate = np.diff(stamps) / np.diff(np.concatenate([[b0], fired]))
         assert np.all(np.abs(rate - 1.0) <= 0.08), (b0, b1, rate)    # stamps advance with the firings (±8 %)
+
+
+
+def test_auto_waits_out_a_burst_of_late_packets_before_it_decides():
+    """The stand-in's first cast loaded numba's kernels for 0.85 s, and the packets fired meanwhile arrived in one
+    burst: none of the 12 that `auto` decided on was on time, their least delay matched neither clock, and a
+    GPS-synced sensor was taken for a free-running one. Packets whose arrivals span much less than their stamps
+    came in a burst: `auto` waits for packets nearer their firing time."""
+    from mission.lidar.clock import MATCH_S, BootClock, LidarClock
+    period, m0, u = 1.3e-3, time.monotonic(), 1797500000.25         # UTC − boot of the autopilot
+    boot = BootClock(lambda: [(m0 + 0.02 * k, 0.02 * k) for k in range(-100, 500)])     # boot = mono − m0
+    clock = LidarClock("auto", boot, unix_minus_boot=lambda: (2.0, u), packet_s=period)
+    got, decided_at = [], None
+    for k in range(1200):
+        fired = 2.0 + k * period                                   # boot s of the packet's first firing
+        late = fired < 2.85                                        # fired while the sender stalled: one burst
+        arrival = 2.85 + 1e-6 * k if late else fired + period + 2e-4
+        got.append(clock.boot_s((fired + u) % 3600.0, m0 + arrival))
+        if decided_at is None and clock.kind is not None:
+            decided_at = k
+    # decided once packets within MATCH_S of their firing came (the burst's tail: 0.5 s late), not on its head
+    assert clock.kind == "gps" and (0.85 - MATCH_S) / period <= decided_at <= 0.85 / period, (clock.kind, decided_at)
+    assert max(abs(t - (2.0 + k * period)) for k, t in enumerate(got) if t is not None) < 1e-6

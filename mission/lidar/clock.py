@@ -22,7 +22,9 @@ firing (:mod:`mission.lidar.velodyne`). What "the hour" means depends on how the
 * ``auto`` -- decided from the first :data:`DETECT_PACKETS` packets once the autopilot's clock is
   known (see :meth:`LidarClock.detect`): stamps that do not advance in packet periods → ``receive``;
   least delay within :data:`MATCH_S` of the boot clock → ``sim``; of UTC → ``gps`` (it waits up to
-  :data:`UTC_WAIT_S` for SYSTEM_TIME to bring the autopilot's UTC); else ``sensor``. A free-running
+  :data:`UTC_WAIT_S` for SYSTEM_TIME to bring the autopilot's UTC); else ``sensor`` -- unless the packets came
+  in a burst (arrivals spanning under half their stamps: a sender that stalled sends what fired meanwhile
+  at once, late), which holds no delay floor: it waits (up to UTC_WAIT_S) for packets on time. A free-running
   sensor whose count happens to lie within MATCH_S of boot time or UTC is taken for that clock (an
   error of at most MATCH_S): on a real drone set the kind you wired.
 
@@ -393,6 +395,9 @@ class LidarClock:
             cands = [(abs(d), k) for d, k in ((d_sim, "sim"), (d_gps, "gps")) if -MATCH_S <= d <= MATCH_S]
             if cands:
                 kind = min(cands)[1]
+            elif not force and _in_a_burst(stamps[-DETECT_PACKETS:], arr[-DETECT_PACKETS:]) \
+                    and seen[-1][1] - seen[0][1] < UTC_WAIT_S:
+                return False                         # late all at once: no delay floor in them yet
         self.kind, self.detected_after = kind, len(seen)
         replay, self._seen = seen[-DETECT_PACKETS:], []
         for s, m, a in replay:                       # seed the offset floor / delay statistics (recent ones only)
@@ -420,6 +425,16 @@ def unwrap_near(t_past_hour_s, reference_s: float):
         return t_past_hour_s + HOUR_S * round((reference_s - t_past_hour_s) / HOUR_S)
     t = np.asarray(t_past_hour_s, dtype=np.float64)
     return t + HOUR_S * np.round((reference_s - t) / HOUR_S)
+
+
+def _in_a_burst(stamps_s: np.ndarray, arrivals_s: np.ndarray) -> bool:
+    """Whether packets stamped ``stamps_s`` arrived (``arrivals_s``, the same clock's seconds) in under half the
+    time their stamps span: sent together after a stall of the sender, none of them on time."""
+    s = np.sort(np.asarray(stamps_s, dtype=np.float64))
+    if len(s) > 1 and s[-1] - s[0] > HOUR_S / 2:     # the hour wrapped among them
+        s = np.sort((s + HOUR_S / 2) % HOUR_S)
+    a = np.asarray(arrivals_s, dtype=np.float64)
+    return len(s) > 1 and float(a.max() - a.min()) < 0.5 * float(s[-1] - s[0])
 
 
 def _advances_in_periods(stamps_s: np.ndarray, period_s: float, share: float = 0.7) -> bool:
