@@ -92,8 +92,9 @@ def test_fly_px4_sitl_with_a_gps_synced_velodyne(px4_sitl_instance, tmp_path, ca
     # drift-following stamps and the measured spin). A datagram the kernel drops on a loaded machine still
     # breaks a rotation. Either marks the flight degraded, as it should; neither may touch more than 0.1 %.
     lidar = s["lidar"]
-    assert lidar["rejected_total"] <= 1e-3 * lidar["packets"], lidar["rejected"]
-    assert lidar["rejected_total"] == lidar["rejected"]["azimuth"] + lidar["rejected"]["duplicate"], lidar["rejected"]
+    why = json.dumps({k: lidar.get(k) for k in ("packets", "rejected", "last_error", "clock")})   # all, untruncated
+    assert lidar["rejected_total"] <= 1e-3 * lidar["packets"], why
+    assert lidar["rejected_total"] == lidar["rejected"]["azimuth"] + lidar["rejected"]["duplicate"], why
     assert s["status"] == "completed" or all("lost packets" in r or "rejected (azimuth" in r for r in s["degraded"]), s
     assert s["collisions"] == 0 and s["points"] > 1000
     assert lidar["clock"]["kind"] == "gps", lidar["clock"]          # `auto` finds the stand-in's GPS sync
