@@ -199,10 +199,9 @@ def test_packets_cast_after_a_stall_are_stamped_at_their_own_firing_time():
         assert np.all(np.abs(rate - 1.0) <= 0.08), (b0, b1, rate)    # stamps advance with the firings (±8 %)
 
 
-
 def test_auto_waits_out_a_burst_of_late_packets_before_it_decides():
-    """The stand-in's first cast loaded numba's kernels for 0.85 s, and the packets fired meanwhile arrived in one
-    burst: none of the 12 that `auto` decided on was on time, their least delay matched neither clock, and a
+    """The stand-in's first cast loaded numba's kernels (0.7-1.2 s), and the packets fired meanwhile arrived in one
+    burst, the first 0.85 s late: none of the 12 that `auto` decided on was on time, their least delay matched neither clock, and a
     GPS-synced sensor was taken for a free-running one. Packets whose arrivals span much less than their stamps
     came in a burst: `auto` waits for packets nearer their firing time."""
     from mission.lidar.clock import MATCH_S, BootClock, LidarClock
