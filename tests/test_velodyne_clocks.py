@@ -201,9 +201,9 @@ def test_packets_cast_after_a_stall_are_stamped_at_their_own_firing_time():
 
 def test_auto_waits_out_a_burst_of_late_packets_before_it_decides():
     """The stand-in's first cast loaded numba's kernels (0.7-1.2 s), and the packets fired meanwhile arrived in one
-    burst, the first 0.85 s late: none of the 12 that `auto` decided on was on time, their least delay matched neither clock, and a
-    GPS-synced sensor was taken for a free-running one. Packets whose arrivals span much less than their stamps
-    came in a burst: `auto` waits for packets nearer their firing time."""
+    burst, the first 0.85 s late: none of the 12 that `auto` decided on was on time, their least delay matched
+    neither clock, and a GPS-synced sensor was taken for a free-running one. Packets whose arrivals span much
+    less than their stamps came in a burst: `auto` waits for packets nearer their firing time."""
     from mission.lidar.clock import MATCH_S, BootClock, LidarClock
     period, m0, u = 1.3e-3, time.monotonic(), 1797500000.25         # UTC − boot of the autopilot
     boot = BootClock(lambda: [(m0 + 0.02 * k, 0.02 * k) for k in range(-100, 500)])     # boot = mono − m0
