@@ -176,16 +176,12 @@ class Sitl:
 
     def _make_lidar(self, host: str):
         try:
-            from sim.velodyne_tx import make_streamer
+            from sim.velodyne_tx import load_kernels, make_streamer
         except ImportError:
             return None
         stream = make_streamer(self.cfg, self.world, self.vehicle, instance=self.instance, host=host, seed=self.seed,
                                utc_at_boot_s=self.utc_at_boot_s)
-        warm = make_streamer(self.cfg, self.world, self.vehicle, instance=self.instance, host=host, seed=self.seed)
-        try:                             # numba compiles (or loads) the ray and packet kernels here, not in the loop
-            warm.encoder.feed(warm.lidar.cast_returns(self.vehicle.pose_at, 0, 48))   # nothing is sent
-        finally:
-            warm.close()
+        load_kernels(self.cfg.lidar, self.world, self.vehicle.pose_at)   # here, not in the loop
         return stream
 
     @property

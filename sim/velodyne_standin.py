@@ -51,7 +51,7 @@ from mission.config import Config
 from mission.lidar.clock import BootClock, UtcOffset
 from mission.lidar.pose_buffer import NoPoseError, PoseBuffer
 from sim.lidar import LidarSim
-from sim.velodyne_tx import SENSOR_CLOCKS, LidarStream, PacketEncoder, SensorClock
+from sim.velodyne_tx import SENSOR_CLOCKS, LidarStream, SensorClock, load_kernels
 
 STANDIN_SYSTEM, STANDIN_COMPONENT = 201, 158          # a peripheral: not the GCS (255), the companion (245) nor an autopilot
 _STREAMS = {"ATTITUDE": 30, "LOCAL_POSITION_NED": 32, "SYSTEM_TIME": 2}
@@ -124,11 +124,9 @@ class StandInVelodyne:
         self.conn = mavutil.mavlink_connection(mavlink, source_system=STANDIN_SYSTEM,
                                                source_component=STANDIN_COMPONENT, autoreconnect=False)
         self.poses = PoseBuffer()
-        # numba compiles (or loads) the ray and packet kernels here: in the first cast they took 0.7-1.2 s, and
-        # the packets fired meanwhile went out in one burst 0.85 s late (a real sensor sends each as it fires),
-        # so `lidar.time_source: auto` saw no on-time packet and took a GPS-synced sensor for a free-running one
-        PacketEncoder(self.lidar_sim.pattern, self.cfg.lidar.return_mode).feed(
-            self.lidar_sim.cast_returns(self._pose_at, 0, 48))
+        # before the stream starts: loaded in its first cast, the first packets went out 0.85 s late in one burst,
+        # and `lidar.time_source: auto` took the GPS-synced sensor for a free-running one
+        load_kernels(self.cfg.lidar, self.world, self._pose_at)
         self._samples: list[tuple[float, float]] = []
         self.boot = BootClock(lambda: self._samples[-64:])
         self._utc = UtcOffset()                  # the autopilot's UTC − boot from its SYSTEM_TIME samples

@@ -39,7 +39,7 @@ import numpy as np
 from mission.lidar.models import BeamPattern
 from mission.lidar.velodyne import (BLOCKS_PER_PACKET, HOUR_US, PACKET_SIZE, RETURN_MODES,
                               SLOTS_PER_BLOCK, PacketFormat, packet_format)
-from mission.config import Config
+from mission.config import Config, LidarConfig
 from sim.lidar import LidarSim, PoseFn, RayCaster, Returns, Scan
 
 
@@ -429,6 +429,14 @@ class LidarStream:
 
     def close(self) -> None:
         self._sock.close()
+
+
+def load_kernels(lidar_cfg: LidarConfig, world: RayCaster, pose_at: PoseFn) -> None:
+    """Compile (or load from numba's cache) the ray and packet kernels, on a throwaway sensor (the stream's own
+    random draws stay as seeded): in a stream's first cast they take 0.7-1.2 s, and the packets fired meanwhile
+    would go out in one burst, late (a real sensor sends each as it fires). Nothing is sent."""
+    lidar = LidarSim(lidar_cfg, world, 0)
+    PacketEncoder(lidar.pattern, lidar_cfg.return_mode).feed(lidar.cast_returns(pose_at, 0, 48))
 
 
 def make_streamer(cfg: Config, world: RayCaster, vehicle, *, instance: int = 0, host: str | None = None,

@@ -427,12 +427,18 @@ def unwrap_near(t_past_hour_s, reference_s: float):
     return t + HOUR_S * np.round((reference_s - t) / HOUR_S)
 
 
-def _in_a_burst(stamps_s: np.ndarray, arrivals_s: np.ndarray) -> bool:
-    """Whether packets stamped ``stamps_s`` arrived (``arrivals_s``, the same clock's seconds) in under half the
-    time their stamps span: sent together after a stall of the sender, none of them on time."""
+def _sorted_stamps(stamps_s: np.ndarray) -> np.ndarray:
+    """Stamps (s past the hour) sorted in firing order: shifted by half an hour where the hour wrapped among them."""
     s = np.sort(np.asarray(stamps_s, dtype=np.float64))
     if len(s) > 1 and s[-1] - s[0] > HOUR_S / 2:     # the hour wrapped among them
         s = np.sort((s + HOUR_S / 2) % HOUR_S)
+    return s
+
+
+def _in_a_burst(stamps_s: np.ndarray, arrivals_s: np.ndarray) -> bool:
+    """Whether packets stamped ``stamps_s`` arrived (``arrivals_s``, the same clock's seconds) in under half the
+    time their stamps span: sent together after a stall of the sender, none of them on time."""
+    s = _sorted_stamps(stamps_s)
     a = np.asarray(arrivals_s, dtype=np.float64)
     return len(s) > 1 and float(a.max() - a.min()) < 0.5 * float(s[-1] - s[0])
 
@@ -440,10 +446,7 @@ def _in_a_burst(stamps_s: np.ndarray, arrivals_s: np.ndarray) -> bool:
 def _advances_in_periods(stamps_s: np.ndarray, period_s: float, share: float = 0.7) -> bool:
     """Sorted, neighbouring stamps differ by k packet periods (1 ≤ k ≤ 8, 5 % or 3 µs) for at least
     ``share`` of the pairs: a clock that ticks with the firings (lost or reordered packets allowed)."""
-    s = np.sort(np.asarray(stamps_s, dtype=np.float64))
-    if len(s) > 1 and s[-1] - s[0] > HOUR_S / 2:     # the hour wrapped among them
-        s = np.sort((s + HOUR_S / 2) % HOUR_S)
-    d = np.diff(s)
+    d = np.diff(_sorted_stamps(stamps_s))
     k = np.round(d / period_s)
     ok = (k >= 1) & (k <= 8) & (np.abs(d - k * period_s) <= np.maximum(0.05 * period_s, 3e-6))
     return bool(len(d)) and float(ok.mean()) >= share

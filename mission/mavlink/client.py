@@ -130,8 +130,12 @@ class VehicleState:
     home: Optional[tuple[float, float, float, float, float, float]] = None
     # GPS_GLOBAL_ORIGIN: lat, lon (deg), alt (m AMSL) of the local frame's origin
     gps_origin: Optional[tuple[float, float, float]] = None
-    unix_minus_boot_s: Optional[float] = None   # SYSTEM_TIME: UTC − boot time (s); None until it carries a UTC
     system_time: Optional[tuple[float, float]] = None   # the newest SYSTEM_TIME with a UTC: (boot s, UTC − boot s)
+
+    @property
+    def unix_minus_boot_s(self) -> Optional[float]:
+        """SYSTEM_TIME: UTC − boot time (s); None until it carries a UTC."""
+        return None if self.system_time is None else self.system_time[1]
 
 
 class MavLink:
@@ -372,8 +376,8 @@ class MavLink:
 
     def _on_system_time(self, msg, now: float) -> None:
         if msg.time_unix_usec > 0:                     # 0: the autopilot has no UTC yet (no GPS time)
-            self.state.unix_minus_boot_s = msg.time_unix_usec * 1e-6 - msg.time_boot_ms * 1e-3
-            self.state.system_time = (msg.time_boot_ms * 1e-3, self.state.unix_minus_boot_s)
+            boot_s = msg.time_boot_ms * 1e-3
+            self.state.system_time = (boot_s, msg.time_unix_usec * 1e-6 - boot_s)
 
     def _on_timesync(self, msg, now: float) -> None:
         if msg.tc1 != 0:

@@ -14,6 +14,8 @@ observation and reward, and no explorer state is kept.
 """
 from __future__ import annotations
 
+import collections
+
 import numpy as np
 
 from mission.config import Config
@@ -34,7 +36,7 @@ class Observer:
         self.explorer = ExplorerState(ex, self.origin_ned) if ex.enabled or ex.novelty_reward > 0 else None
         self.new_voxels = 0
         """Voxels first occupied by the last step's points (0 without explorer state)."""
-        self.recent_ned: list[np.ndarray] = []
+        self.recent_ned: collections.deque[np.ndarray] = collections.deque(maxlen=shield.LOOP_STEPS)
         """Where the last ``shield.LOOP_STEPS`` steps started, oldest first (the move shield's loops)."""
         self._last_ned: np.ndarray | None = None
 
@@ -50,7 +52,7 @@ class Observer:
 
     def _account(self, kept_ned: np.ndarray, position_ned: np.ndarray) -> None:
         if self._last_ned is not None:
-            self.recent_ned = [*self.recent_ned, self._last_ned][-shield.LOOP_STEPS:]
+            self.recent_ned.append(self._last_ned)
         self._last_ned = np.asarray(position_ned, np.float64).reshape(3).copy()
         if self.explorer is None:
             return
