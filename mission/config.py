@@ -275,6 +275,11 @@ class ExplorerConfig:
         gt=0,
     )
     visits_full: int = spec(3, "a cell visited this many times reads 1 in the visited channel", ge=1)
+    view_gain: bool = spec(
+        False,
+        "add 3 view-gain channels to obs['grids'] (mission/perception/viewgain.py): how much unknown space a scan "
+        "one or two moves away would see, given the map and the free space the scans so far looked through",
+    )
     novelty_reward: float = spec(
         0.0,
         "β: reward per newly occupied voxel (edge voxel_m), added to Eq. 6-8 (0 = the paper's reward)",

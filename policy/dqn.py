@@ -15,7 +15,7 @@ import json
 import math
 import pathlib
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from typing import Callable
 
 import numpy as np
@@ -109,12 +109,22 @@ class Learner:
 
     def _warm_start(self, path: str, cfg: Config) -> None:
         """Load the weights of the saved policy ``path`` (``train.init_policy``) into the online network."""
-        from policy.files import PolicyFileError, load_q_network
-        net, _ = load_q_network(path, cfg)
-        if net.spec != self.spec:
+        from policy.files import PolicyFileError, check_spec, load_q_network
+        net, spec = load_q_network(path)
+        state = net.state_dict()
+        added = self.spec.grid_channels - net.spec.grid_channels
+        if net.spec.grid_channels and added > 0 and replace(net.spec, grid_channels=self.spec.grid_channels) == self.spec:
+            # the config adds the view-gain channels to a policy saved without them: they enter through zero
+            # weights, so the warm start's Q-values are exactly the saved policy's until training moves them
+            check_spec(spec, replace(cfg, explorer=replace(cfg.explorer, view_gain=False)), path)
+            w = state["grid_encoder.0.weight"]                                # (out, C_saved, 3, 3)
+            state["grid_encoder.0.weight"] = torch.cat([w, w.new_zeros(w.shape[0], added, *w.shape[2:])], 1)
+        elif net.spec != self.spec:
             raise PolicyFileError(f"train.init_policy {path}: its network {net.spec} differs from this "
                                   f"config's {self.spec}")
-        self.q_net.load_state_dict(net.state_dict())
+        else:
+            check_spec(spec, cfg, path)
+        self.q_net.load_state_dict(state)
 
     def update(self, beta: float) -> dict:
         """One gradient step on a batch of ``train.batch_size`` (IS exponent ``beta``); returns its stats."""

@@ -160,7 +160,7 @@ def test_nbv_prefers_the_side_it_has_not_seen():
     ctx = DecisionContext(m, pos, np.array([0.0, 0.0, -20.0]), cfg.mdp.c_step_m, False, 0)
     assert nbv.names[nbv.act({}, ctx)] == "+E" and nbv.last_gain > 0
     nodes, paths = nbv.candidates(np.zeros((0, 3)), pos, ctx.origin_ned, cfg.mdp.c_step_m)
-    gain = {nbv.names[f]: len(s) for (f, _), s in zip(paths, nbv.gain_sets(nodes)[1:])}
+    gain = {nbv.names[f]: len(s) for (f, _), s in zip(paths, nbv.grid.gain_sets(nodes)[1:])}
     assert gain["+E"] > gain["-E"] and gain["+E"] == max(gain.values())
 
 

@@ -2,18 +2,16 @@
 
 Every decision (needs a :class:`DecisionContext`: the onboard map O_t and the pose):
 
-1. **Column grid.** The map points within ``max_range_m + k·C_step`` of the vehicle are binned into
-   north/east columns of edge ``cell_m`` (2 m) around it; a column is *known* once it holds a point, and
-   its *top* is its highest point (up). Unknown columns are treated as free (optimistic) ground-level space.
+1. **Voxel grid.** The map's points and every scan position so far, on the origin-anchored voxel grid of
+   :class:`mission.perception.viewgain.ViewGainMap` (``cell_m``, 2 m): occupied voxels and the free space
+   the scans looked through.
 2. **Candidates.** Every lattice point reachable in ≤ ``k`` actions (C_step each, holds excluded), through
    moves whose corridor holds no map point (the greedy policy's test: nothing within ``corridor_m`` of the
    segment, up to C_step + 2 m ahead) and within the mission's altitude limits.
-3. **Gain.** From each candidate, the LIDAR's own beams (its channel elevations, ``azimuths`` evenly
-   spaced azimuths, level mount) are marched through the grid every ``cell_m`` up to ``max_range_m``. A
-   ray stops where it meets a known column at or below that column's top (it hits mapped surface) or the
-   ground (up ≤ 0). The candidate's gain set is the unknown columns its rays reach before stopping, at up
-   ≤ ``max_surface_up_m`` (where a surface could still hide), the ground column where a ray stops included.
-4. **Choice.** A path's score is the size of the union of its viewpoints' gain sets (a column seen twice
+3. **Gain.** Each candidate's gain set (:meth:`ViewGainMap.gain_sets`): the voxels, neither occupied nor
+   observed, that the LIDAR's own beams (``azimuths`` per channel) would reach from there before a map point,
+   the ground or the grid's edge stops them, within the map's box and no higher than its top.
+4. **Choice.** A path's score is the size of the union of its viewpoints' gain sets (a voxel seen twice
    counts once). The first move of the best path is taken (ties: the shorter path, then the lower action
    index). When no path gains anything it falls back to the greedy lookahead.
 
@@ -21,18 +19,17 @@ Cost: ~(1 + 6 + 18) candidates × 16 channels × ``azimuths`` rays × (max_range
 """
 from __future__ import annotations
 
-import math
-
 import numpy as np
 
 from mission.actions import action_names, action_vectors
 from mission.config import Config
 from mission.decision.interface import DecisionContext
 from mission.perception.shield import corridor_blocked
+from mission.perception.viewgain import ViewGainMap
 
 
 class NextBestViewPolicy:
-    """Receding-horizon next-best-view on a column grid of the onboard map (module docstring)."""
+    """Receding-horizon next-best-view on a voxel grid of the onboard map (module docstring)."""
 
     def __init__(self, cfg: Config, k: int = 2, cell_m: float = 2.0, azimuths: int = 16,
                  extent_m: float = 300.0, height_m: float = 100.0, corridor_m: float = 2.0):
@@ -44,12 +41,7 @@ class NextBestViewPolicy:
         self.vectors = action_vectors(cfg.mdp.planar)
         self.hold = self.names.index("hold")
         self.range_m = float(cfg.lidar.max_range_m)
-        el = np.asarray(beam_pattern(cfg.lidar).elevations_rad, np.float64)
-        az = np.arange(int(azimuths)) * (2 * math.pi / int(azimuths))
-        e, a = np.meshgrid(el, az, indexing="ij")
-        self.dirs_ned = np.stack([np.cos(e) * np.cos(a), np.cos(e) * np.sin(a), -np.sin(e)], -1).reshape(-1, 3)
-        dt = 1.25 * self.cell_m
-        self.t = np.arange(1, int(self.range_m / dt) + 1) * dt              # (S,) metres along a ray
+        self.elevations_rad, self.azimuths = beam_pattern(cfg.lidar).elevations_rad, int(azimuths)
         self.fallback = GreedyPolicy(cfg)
         self.extent_m, self.height_m = float(extent_m), float(height_m)
         self.last_gain = 0
@@ -64,28 +56,11 @@ class NextBestViewPolicy:
         """Bring the origin-anchored voxel grid up to date with the map (new points are appended at its end)."""
         if self._grid_origin is None or not np.array_equal(self._grid_origin, origin_ned) or len(points_ned) < self._n_done:
             self._grid_origin = np.asarray(origin_ned, np.float64).copy()
-            self._ground_down = self._grid_origin[2] + self.cfg.mdp.altitude_m      # the start is altitude_m up
-            self.half = int(math.ceil(self.extent_m / self.cell_m))
-            self.shape = (2 * self.half + 1, 2 * self.half + 1, int(math.ceil(self.height_m / self.cell_m)))
-            self.occupied = np.zeros(self.shape, bool)
-            self.observed = np.zeros(self.shape, bool)
+            self.grid = ViewGainMap(self.elevations_rad, self.range_m, self._grid_origin, self.cfg.mdp.altitude_m,
+                                    self.cell_m, self.azimuths, self.extent_m, self.height_m)
             self._n_done = 0
-            self._box_lo = self._box_hi = None
-        new = np.asarray(points_ned[self._n_done:], np.float64)
+        self.grid.add_points(points_ned[self._n_done:])
         self._n_done = len(points_ned)
-        if len(new):
-            lo, hi = new.min(0), new.max(0)
-            self._box_lo = np.minimum(self._box_lo, lo) if self._box_lo is not None else lo
-            self._box_hi = np.maximum(self._box_hi, hi) if self._box_hi is not None else hi
-            ijk = self._voxels(new)
-            ok = np.all((ijk >= 0) & (ijk < self.shape), axis=1)
-            self.occupied[tuple(ijk[ok].T)] = True
-
-    def _voxels(self, points_ned: np.ndarray) -> np.ndarray:
-        """Integer voxel indices (..., 3) of absolute NED points (..., 3): north, east, height above ground."""
-        ne = np.floor((points_ned[..., :2] - self._grid_origin[:2]) / self.cell_m + 0.5).astype(np.int64) + self.half
-        k = np.floor((self._ground_down - points_ned[..., 2]) / self.cell_m).astype(np.int64)
-        return np.concatenate([ne, k[..., None]], -1)
 
     def candidates(self, near: np.ndarray, pos: np.ndarray, origin: np.ndarray, c_step: float):
         """``(nodes (C, 3) NED, paths)``: lattice points within k free moves; each path is (first move, node ids)."""
@@ -116,40 +91,6 @@ class NextBestViewPolicy:
             frontier = nxt
         return np.array(nodes), paths
 
-    def _rays(self, nodes: np.ndarray):
-        """March the beams from each node (C, 3) NED: ``(ijk (C, R, S, 3), flat ids, reach mask (C, R, S))``,
-        reach = the samples up to and including where each ray stops (step 3). Works in voxel units."""
-        v0 = np.empty_like(nodes)                                                # nodes in voxel units
-        v0[:, :2] = (nodes[:, :2] - self._grid_origin[:2]) / self.cell_m + 0.5 + self.half
-        v0[:, 2] = (self._ground_down - nodes[:, 2]) / self.cell_m
-        dv = self.dirs_ned * np.array([1.0, 1.0, -1.0]) / self.cell_m            # (R, 3) per metre
-        v = v0[:, None, None, :].astype(np.float32) + (dv[None, :, None, :] * self.t[None, None, :, None]).astype(np.float32)
-        ijk = np.floor(v).astype(np.int32)                                       # (C, R, S, 3)
-        shape = np.array(self.shape, np.int32)
-        inside = np.all((ijk >= 0) & (ijk < shape), axis=-1)
-        ground = v[..., 2] < 0.0                                                 # below the ground plane
-        ijk = np.minimum(np.maximum(ijk, 0), shape - 1)
-        flat = (ijk[..., 0] * shape[1] + ijk[..., 1]) * shape[2] + ijk[..., 2]
-        hit = self.occupied.ravel()[flat] & inside
-        stop = hit | ground | ~inside
-        first = np.where(stop.any(-1), stop.argmax(-1), stop.shape[-1])          # (C, R) first stopping sample
-        reach = (np.arange(stop.shape[-1])[None, None, :] <= first[..., None]) & inside
-        return ijk, flat, reach
-
-    def mark_observed(self, position_ned: np.ndarray) -> None:
-        """The voxels the scan at ``position_ned`` (3,) looked through are observed (free or mapped)."""
-        _, flat, reach = self._rays(np.asarray(position_ned, np.float64)[None])
-        self.observed.ravel()[flat[reach]] = True
-
-    def gain_sets(self, nodes: np.ndarray) -> list[np.ndarray]:
-        """Per node (C, 3) NED: the sorted ids of the unknown voxels in the mapped area its rays would see."""
-        ijk, flat, reach = self._rays(nodes)
-        lo, hi = self._voxels(self._box_lo[None])[0], self._voxels(self._box_hi[None])[0]
-        i, j, k = ijk[..., 0], ijk[..., 1], ijk[..., 2]
-        keep = (reach & ~self.occupied.ravel()[flat] & ~self.observed.ravel()[flat] & (i >= lo[0]) & (i <= hi[0])
-                & (j >= lo[1]) & (j <= hi[1]) & (k <= lo[2]))       # lo holds the smallest down: the top
-        return [np.unique(flat[c][keep[c]]) for c in range(len(nodes))]
-
     # ------------------------------------------------------------------ the decision
     def preference(self, obs: dict[str, np.ndarray], context: DecisionContext | None = None) -> list[int]:
         order = self.fallback.preference(obs, context)
@@ -162,12 +103,12 @@ class NextBestViewPolicy:
         self._update_grid(pts, origin)
         if len(pts) == 0:
             return order
-        self.mark_observed(pos)                             # what the scan just taken looked through
+        self.grid.mark_observed(pos)                        # what the scan just taken looked through
         near = pts[np.linalg.norm(pts - pos, axis=1) <= c_step + 2.0 + self.corridor_m] if len(pts) else pts
         nodes, paths = self.candidates(near, pos, origin, c_step)
         if not paths:
             return order
-        sets = self.gain_sets(nodes)
+        sets = self.grid.gain_sets(nodes)
         best, best_key = None, None
         for first, ids in paths:
             seen = sets[ids[0]]

@@ -282,6 +282,10 @@ def check_policy_spec(spec: dict, cfg: Config, source: str) -> None:
         problems.append("the policy reads the explorer grids but explorer.enabled is false in the config "
                         "(use --config configs/explorer.yaml or --set explorer.enabled=true)")
     elif got_grids is not None:
+        from mission.perception.explorer import grid_shape
+        if list(got_grids) != list(grid_shape(cfg.explorer)):
+            problems.append(f"the policy reads grids of shape {list(got_grids)} but the config builds "
+                            f"{list(grid_shape(cfg.explorer))} (explorer.view_gain adds 3 channels)")
         want_ex = explorer_spec(cfg)
         for k, v in want_ex.items():
             got = (spec.get("explorer") or {}).get(k)

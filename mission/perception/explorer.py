@@ -132,5 +132,6 @@ class ExplorerState:
 
 
 def grid_shape(cfg: ExplorerConfig) -> tuple[int, int, int]:
-    """(6, G, G): the shape of ``obs["grids"]``."""
-    return (N_CHANNELS, int(cfg.grid_cells), int(cfg.grid_cells))
+    """(C, G, G): the shape of ``obs["grids"]``, C = 6, or 9 with ``view_gain`` (:mod:`.viewgain`'s channels last)."""
+    from mission.perception.viewgain import N_GAIN_CHANNELS
+    return (N_CHANNELS + (N_GAIN_CHANNELS if cfg.view_gain else 0), int(cfg.grid_cells), int(cfg.grid_cells))

@@ -5,7 +5,8 @@ V_t and the vehicle's position returns r_t, and :meth:`Observer.observe` returns
 
     {"matrices": (2, n, m) float32,   # [M_d, M_c] of E_t (Eq. 1-4, :func:`observe`)
      "position": (3,) float32,        # vehicle position − origin o, NED metres
-     "grids":    (6, G, G) float32,   # only with ``explorer.enabled`` (:mod:`.explorer`)
+     "grids":    (C, G, G) float32,   # only with ``explorer.enabled`` (:mod:`.explorer`; C = 6, or 9 with
+                                      # ``explorer.view_gain``: + :func:`.viewgain.view_gain_grids`)
      "allowed":  (A,) float32}        # only with ``explorer.shield``: 1 = a move the shield allows (:mod:`.shield`)
 
 r_t = Eq. 6-8 (:func:`step_reward`) + ``explorer.novelty_reward`` × (voxels V_t occupies for the first
@@ -24,6 +25,7 @@ from mission.perception.explorer import ExplorerState
 from mission.perception.observation import observe
 from mission.perception.reward import step_reward
 from mission.perception.shield import allowed_moves
+from mission.perception.viewgain import ViewGainMap, view_gain_grids
 
 
 class Observer:
@@ -34,6 +36,11 @@ class Observer:
         self.origin_ned = np.asarray(origin_ned, np.float64).reshape(3).copy()
         ex = cfg.explorer
         self.explorer = ExplorerState(ex, self.origin_ned) if ex.enabled or ex.novelty_reward > 0 else None
+        self.view_gain = None
+        if ex.enabled and ex.view_gain:
+            from mission.lidar.models import beam_pattern                # numpy only, as this package
+            self.view_gain = ViewGainMap(beam_pattern(cfg.lidar).elevations_rad, cfg.lidar.max_range_m,
+                                         self.origin_ned, cfg.mdp.altitude_m)
         self.new_voxels = 0
         """Voxels first occupied by the last step's points (0 without explorer state)."""
         self.recent_ned: collections.deque[np.ndarray] = collections.deque(maxlen=shield.LOOP_STEPS)
@@ -54,6 +61,9 @@ class Observer:
         if self._last_ned is not None:
             self.recent_ned.append(self._last_ned)
         self._last_ned = np.asarray(position_ned, np.float64).reshape(3).copy()
+        if self.view_gain is not None:
+            self.view_gain.add_points(kept_ned)
+            self.view_gain.mark_observed(position_ned)
         if self.explorer is None:
             return
         self.new_voxels = self.explorer.add_points(kept_ned)
@@ -68,6 +78,11 @@ class Observer:
                "position": (pos - self.origin_ned).astype(np.float32)}
         if self.cfg.explorer.enabled:
             obs["grids"] = self.explorer.grids(pos)
+            if self.view_gain is not None:
+                m = self.cfg.mdp
+                gains = view_gain_grids(self.view_gain, pos, self.cfg.explorer.grid_cells, m.c_step_m, m.planar,
+                                        m.min_altitude_m, m.max_altitude_m)
+                obs["grids"] = np.concatenate([obs["grids"], gains])
         if self.cfg.explorer.shield:
             m = self.cfg.mdp
             obs["allowed"] = allowed_moves(map_, pos, m.c_step_m, m.planar, m.min_altitude_m, m.max_altitude_m,
