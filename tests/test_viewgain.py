@@ -144,6 +144,14 @@ def test_warm_start_adds_the_view_gain_channels_through_zero_weights(tmp_path):
                              f"train.init_policy={tmp_path / 'six' / 'policy.pt'}")
     with pytest.raises(PolicyFileError, match="explorer.cell_m"):
         Learner(other)
+    from mission.config import load_config
+    from mission.decision.runtimes import observation_for
+    from policy.files import save_policy
+    (tmp_path / "nine").mkdir()
+    stem = save_policy(tmp_path / "nine" / "policy", learner.q_net, wide)
+    flown, note = observation_for(str(stem), load_config(None))        # as `aerolidar fly --policy` finds it
+    assert flown.explorer.view_gain and flown.explorer.shield and "explorer.view_gain" in note
+    assert grid_shape(flown.explorer) == (9, 7, 7)
     env.close()
 
 

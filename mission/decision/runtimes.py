@@ -227,7 +227,7 @@ def observation_for(policy: str, cfg: Config) -> tuple[Config, str | None]:
     """The config whose observation ``policy`` (a name; a stem, .json, .onnx, .ts or .pt file) reads: ``cfg``
     itself, or, when the policy file reads the explorer grids and ``cfg`` does not build them, ``cfg`` with
     the explorer observation the policy was trained with (the grid settings of its spec, ``explorer.shield``
-    of its training config) and a line saying so.
+    and ``explorer.view_gain`` of its training config) and a line saying so.
 
     A policy file thus flies with the default config as it was trained (the bundled explorer policy does);
     a config that enables the explorer itself is used as it is. Unreadable files are left to
@@ -244,10 +244,12 @@ def observation_for(policy: str, cfg: Config) -> tuple[Config, str | None]:
     from mission.config import build_config
     data = cfg.to_dict()
     spec_ex = meta.get("explorer") or {}
-    shield = bool(((meta.get("config") or {}).get("explorer") or {}).get("shield", False))
-    data["explorer"].update({k: spec_ex[k] for k in EXPLORER_KEYS if k in spec_ex}, enabled=True, shield=shield)
-    note = (f"{path.name} reads the explorer observation: explorer.enabled{' and explorer.shield' if shield else ''} "
-            "on, grid settings from its spec")
+    trained = (meta.get("config") or {}).get("explorer") or {}
+    shield, view_gain = bool(trained.get("shield", False)), bool(trained.get("view_gain", False))
+    data["explorer"].update({k: spec_ex[k] for k in EXPLORER_KEYS if k in spec_ex}, enabled=True, shield=shield,
+                            view_gain=view_gain)
+    on = ["explorer.enabled"] + ["explorer.shield"] * shield + ["explorer.view_gain"] * view_gain
+    note = f"{path.name} reads the explorer observation: {', '.join(on)} on, grid settings from its spec"
     return build_config(data, source=f"{cfg.source} + {path.name}'s observation"), note
 
 
