@@ -109,6 +109,21 @@ class ViewGainMap:
         return [np.unique(flat[c][keep[c]]) for c in range(len(nodes))]
 
 
+def move_gains(gains: ViewGainMap, position_ned: np.ndarray, c_step_m: float, planar: bool,
+               min_altitude_m: float, max_altitude_m: float) -> np.ndarray:
+    """(A,) int64, in :mod:`mission.actions` order: |gain set| of the point each move ends at, C_step away;
+    −1 for hold and for a move whose target altitude leaves [``min_altitude_m``, ``max_altitude_m``]
+    (altitude above home = −down, as the env clips)."""
+    from mission.actions import action_names, action_vectors
+    pos = np.asarray(position_ned, np.float64).reshape(3)
+    names, vectors = action_names(planar), action_vectors(planar)
+    to = pos + c_step_m * vectors
+    ok = np.array([n != "hold" and min_altitude_m - 1e-6 <= -q[2] <= max_altitude_m + 1e-6 for n, q in zip(names, to)])
+    out = np.full(len(names), -1, np.int64)
+    out[ok] = [len(s) for s in gains.gain_sets(to[ok])]
+    return out
+
+
 def view_gain_grids(gains: ViewGainMap, position_ned: np.ndarray, grid_cells: int, c_step_m: float, planar: bool,
                     min_altitude_m: float, max_altitude_m: float) -> np.ndarray:
     """(3, G, G) float32: the view gains of the viewpoints one C_step move away, on the explorer's fine grid (row
@@ -121,18 +136,13 @@ def view_gain_grids(gains: ViewGainMap, position_ned: np.ndarray, grid_cells: in
        [``min_altitude_m``, ``max_altitude_m``] (altitude above home = −down) and when ``planar``;
     2. *below*: likewise, one C_step down.
     """
-    pos = np.asarray(position_ned, np.float64).reshape(3)
-    g, c = int(grid_cells), int(grid_cells) // 2
-    cells, nodes = [], []
-    for di, dj in ((1, 0), (0, 1), (-1, 0), (0, -1)):                     # +N, +E, -N, -E
-        cells.append((0, c + di, c + dj))
-        nodes.append(pos + c_step_m * np.array([di, dj, 0.0]))
-    for channel, sign in () if planar else ((1, -1.0), (2, 1.0)):          # up is −down
-        q = pos + np.array([0.0, 0.0, sign * c_step_m])
-        if min_altitude_m - 1e-6 <= -q[2] <= max_altitude_m + 1e-6:
-            cells.append((channel, c, c))
-            nodes.append(q)
-    out = np.zeros((N_GAIN_CHANNELS, g, g), np.float32)
-    for (ch, i, j), s in zip(cells, gains.gain_sets(np.array(nodes))):
-        out[ch, i, j] = min(math.log1p(len(s)) / math.log1p(GAIN_FULL), 1.0)
+    from mission.actions import action_names
+    c = int(grid_cells) // 2
+    cell = {"+N": (0, c + 1, c), "+E": (0, c, c + 1), "-N": (0, c - 1, c), "-E": (0, c, c - 1),
+            "-D": (1, c, c), "+D": (2, c, c)}
+    out = np.zeros((N_GAIN_CHANNELS, int(grid_cells), int(grid_cells)), np.float32)
+    counts = move_gains(gains, position_ned, c_step_m, planar, min_altitude_m, max_altitude_m)
+    for name, n in zip(action_names(planar), counts):
+        if n >= 0:
+            out[cell[name]] = min(math.log1p(n) / math.log1p(GAIN_FULL), 1.0)
     return out
