@@ -280,12 +280,6 @@ class ExplorerConfig:
         "add 3 view-gain channels to obs['grids'] (mission/perception/viewgain.py): how much unknown space a scan "
         "one or two moves away would see, given the map and the free space the scans so far looked through",
     )
-    gain_rule_voxels: int = spec(
-        0,
-        "the shield's gain rule (with explorer.shield): while some allowed move's view gain "
-        "(mission/perception/viewgain.py) is at least this many voxels, only such moves are allowed (0 = off)",
-        ge=0,
-    )
     novelty_reward: float = spec(
         0.0,
         "β: reward per newly occupied voxel (edge voxel_m), added to Eq. 6-8 (0 = the paper's reward)",

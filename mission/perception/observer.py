@@ -25,7 +25,7 @@ from mission.perception.explorer import ExplorerState
 from mission.perception.observation import observe
 from mission.perception.reward import step_reward
 from mission.perception.shield import allowed_moves
-from mission.perception.viewgain import ViewGainMap, move_gains, view_gain_grids
+from mission.perception.viewgain import ViewGainMap, view_gain_grids
 
 
 class Observer:
@@ -37,7 +37,7 @@ class Observer:
         ex = cfg.explorer
         self.explorer = ExplorerState(ex, self.origin_ned) if ex.enabled or ex.novelty_reward > 0 else None
         self.view_gain = None
-        if ex.enabled and (ex.view_gain or (ex.shield and ex.gain_rule_voxels > 0)):
+        if ex.enabled and ex.view_gain:
             from mission.lidar.models import beam_pattern                # numpy only, as this package
             self.view_gain = ViewGainMap(beam_pattern(cfg.lidar).elevations_rad, cfg.lidar.max_range_m,
                                          self.origin_ned, cfg.mdp.altitude_m)
@@ -78,7 +78,7 @@ class Observer:
                "position": (pos - self.origin_ned).astype(np.float32)}
         if self.cfg.explorer.enabled:
             obs["grids"] = self.explorer.grids(pos)
-            if self.cfg.explorer.view_gain:
+            if self.view_gain is not None:
                 m = self.cfg.mdp
                 gains = view_gain_grids(self.view_gain, pos, self.cfg.explorer.grid_cells, m.c_step_m, m.planar,
                                         m.min_altitude_m, m.max_altitude_m)
@@ -87,9 +87,4 @@ class Observer:
             m = self.cfg.mdp
             obs["allowed"] = allowed_moves(map_, pos, m.c_step_m, m.planar, m.min_altitude_m, m.max_altitude_m,
                                            np.array(self.recent_ned).reshape(-1, 3))
-            if self.view_gain is not None and self.cfg.explorer.gain_rule_voxels > 0:
-                gain = move_gains(self.view_gain, pos, m.c_step_m, m.planar, m.min_altitude_m, m.max_altitude_m)
-                worth = (obs["allowed"] > 0.5) & (gain >= self.cfg.explorer.gain_rule_voxels)
-                if worth.any():
-                    obs["allowed"] = worth.astype(np.float32)
         return obs
