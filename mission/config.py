@@ -278,7 +278,7 @@ class ExplorerConfig:
     view_gain: bool = spec(
         False,
         "add 3 view-gain channels to obs['grids'] (mission/perception/viewgain.py): how much unknown space a scan "
-        "one or two moves away would see, given the map and the free space the scans so far looked through",
+        "one move away would see, given the map and the free space the scans so far looked through",
     )
     novelty_reward: float = spec(
         0.0,

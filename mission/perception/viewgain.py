@@ -26,6 +26,8 @@ import math
 
 import numpy as np
 
+from mission.actions import action_names, action_vectors
+
 GAIN_FULL = 2000                 # a view gain of this many voxels reads 1.0 in the view-gain channels
 N_GAIN_CHANNELS = 3
 
@@ -114,7 +116,6 @@ def move_gains(gains: ViewGainMap, position_ned: np.ndarray, c_step_m: float, pl
     """(A,) int64, in :mod:`mission.actions` order: |gain set| of the point each move ends at, C_step away;
     −1 for hold and for a move whose target altitude leaves [``min_altitude_m``, ``max_altitude_m``]
     (altitude above home = −down, as the env clips)."""
-    from mission.actions import action_names, action_vectors
     pos = np.asarray(position_ned, np.float64).reshape(3)
     names, vectors = action_names(planar), action_vectors(planar)
     to = pos + c_step_m * vectors
@@ -136,7 +137,6 @@ def view_gain_grids(gains: ViewGainMap, position_ned: np.ndarray, grid_cells: in
        [``min_altitude_m``, ``max_altitude_m``] (altitude above home = −down) and when ``planar``;
     2. *below*: likewise, one C_step down.
     """
-    from mission.actions import action_names
     c = int(grid_cells) // 2
     cell = {"+N": (0, c + 1, c), "+E": (0, c, c + 1), "-N": (0, c - 1, c), "-E": (0, c, c - 1),
             "-D": (1, c, c), "+D": (2, c, c)}
