@@ -39,6 +39,7 @@ listen on its GCS stream (``udpin:127.0.0.1:14550``) or any other MAVLink port i
 from __future__ import annotations
 
 import argparse
+import collections
 import copy
 import math
 import threading
@@ -106,7 +107,9 @@ class StandInVelodyne:
 
     Counters: ``packets_sent``, ``refused`` (nobody listening yet), ``skipped`` (sequences never cast),
     ``telemetry`` (messages used),
-    ``has_position`` (a LOCAL_POSITION_NED came), ``utc_source`` ("SYSTEM_TIME" / "host clock" / "").
+    ``has_position`` (a LOCAL_POSITION_NED came), ``utc_source`` ("SYSTEM_TIME" / "host clock" / "");
+    ``clock_log``: the last 64 SYSTEM_TIME samples ``("SYSTEM_TIME", boot s, UTC − boot, host − boot)`` and
+    changes of the stamps' UTC source ``(source, boot s, applied UTC − boot, its target)``, for diagnosis.
     """
 
     def __init__(self, mavlink: str, to: tuple[str, int] = ("127.0.0.1", 2368), *, clock: str = "gps",
@@ -132,6 +135,7 @@ class StandInVelodyne:
         self._utc = UtcOffset()                  # the autopilot's UTC − boot from its SYSTEM_TIME samples
         self._utc_lock = threading.Lock()
         self.utc_source = ""
+        self.clock_log: collections.deque[tuple] = collections.deque(maxlen=64)
         self._applied: Optional[tuple[float, float]] = None    # (offset s, boot time s it was applied at)
         self._boot_at_start: Optional[float] = None
         self._seen: set[str] = set()
@@ -199,6 +203,7 @@ class StandInVelodyne:
             self.telemetry += 1
             t = msg.time_boot_ms * 1e-3
             if kind == "SYSTEM_TIME":
+                self.clock_log.append(("SYSTEM_TIME", t, msg.time_unix_usec * 1e-6 - t, time.time() - t))
                 if msg.time_unix_usec > 0:                # time_boot_ms is truncated: UTC − boot ≥ the truth
                     with self._utc_lock:                  # the target the stamps' offset slews to
                         self._utc.add(t, msg.time_unix_usec * 1e-6 - t)
@@ -234,13 +239,14 @@ class StandInVelodyne:
             return SensorClock("sensor", round(self.sensor_uptime_s - self._boot_at_start, 6))
         with self._utc_lock:
             target, rate = self._utc.at(boot_now), self._utc.rate
-        if target is not None:
-            self.utc_source = "SYSTEM_TIME"
-        else:
-            self.utc_source = "host clock"
+        source = "SYSTEM_TIME" if target is not None else "host clock"
+        if target is None:
             target, rate = time.time() - boot_now, 0.0
         before, self._applied = self._applied, slewed_offset(self._applied, target, boot_now, rate)
         offset, at = self._applied
+        if source != self.utc_source:
+            self.utc_source = source
+            self.clock_log.append((source, boot_now, offset, target))
         move = 0.0                                       # the offset's change per boot s since the last tick:
         if before is not None and at > before[1]:        # packets cast now for firings since then get the
             step = (offset - before[0]) / (at - before[1])   # offset of their own firing time (no step)

@@ -78,7 +78,7 @@ def test_fly_px4_sitl_with_a_gps_synced_velodyne(px4_sitl_instance, tmp_path, ca
                              capture_output=True, text=True, check=True, timeout=30)
     pid = int(started.stdout.split()[-1])
     try:
-        with StandInVelodyne("udpin:127.0.0.1:14550", to=("127.0.0.1", 2368 + i), clock="gps"):
+        with StandInVelodyne("udpin:127.0.0.1:14550", to=("127.0.0.1", 2368 + i), clock="gps") as standin:
             code = cli_fly.main(["--connect", f"udpin:127.0.0.1:{14540 + i}", "--lidar", f"udp:127.0.0.1:{2368 + i}",
                                  "--out", str(out), "--steps", "3", "--policy", "greedy"])
     finally:
@@ -90,13 +90,16 @@ def test_fly_px4_sitl_with_a_gps_synced_velodyne(px4_sitl_instance, tmp_path, ca
     # Nearly every packet is admitted. PX4 SIH's boot clock runs slow of its UTC, 0.6 % on a quiet host and up
     # to 20 % on a loaded one (a CI run of 2026-12-17: 16,194 of 39,078 refused, before UtcOffset, the stand-in's
     # drift-following stamps and the measured spin). A datagram the kernel drops on a loaded machine still
-    # breaks a rotation. Either marks the flight degraded, as it should; neither may touch more than 0.1 %.
+    # breaks a rotation, and a receiver thread starved past lidar.reorder_window_s refuses the packets whose place
+    # it gave up as late (beside two busy loops, 2026-12-22: 1 run of 5 refused 67 of 55,938, 63 azimuth after
+    # the stand-in stalled, 3 late, 1 duplicate). Either marks the flight degraded, as it should; neither may
+    # touch more than 0.1 % on a host without such load.
     lidar = s["lidar"]
     why = json.dumps({k: lidar.get(k) for k in ("packets", "rejected", "last_error", "clock")})   # all, untruncated
     assert lidar["rejected_total"] <= 1e-3 * lidar["packets"], why
-    assert lidar["rejected_total"] == lidar["rejected"]["azimuth"] + lidar["rejected"]["duplicate"], why
+    assert lidar["rejected_total"] == sum(lidar["rejected"][k] for k in ("azimuth", "late", "duplicate")), why
     assert s["status"] == "completed" or all("lost packets" in r or "rejected (azimuth" in r for r in s["degraded"]), s
     assert s["collisions"] == 0 and s["points"] > 1000
-    assert lidar["clock"]["kind"] == "gps", lidar["clock"]          # `auto` finds the stand-in's GPS sync
+    assert lidar["clock"]["kind"] == "gps", (lidar["clock"], list(standin.clock_log))  # `auto` finds the GPS sync
     assert "not reached in" not in log, log[-3000:]
     assert "landed and disarmed" in log

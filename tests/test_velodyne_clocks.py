@@ -2,6 +2,7 @@
 real sockets against the simulator's own SYSTEM_TIME and boot clock."""
 from __future__ import annotations
 
+import collections
 import socket
 import time
 
@@ -187,7 +188,7 @@ def test_packets_cast_after_a_stall_are_stamped_at_their_own_firing_time():
     from sim.velodyne_standin import StandInVelodyne
     samples, _ = _loaded_sitl_system_time(40, drift=0.05)
     me = types.SimpleNamespace(clock="gps", _utc=UtcOffset(), _utc_lock=threading.Lock(), _applied=None,
-                               utc_source="")
+                               utc_source="", clock_log=collections.deque(maxlen=64))
     for b, u in samples[:6]:
         me._utc.add(b, u)
     ticks = [6.0 + 0.002 * k for k in range(200)] + [6.6 + 0.002 * k for k in range(50)]   # a 0.2 s stall

@@ -251,6 +251,7 @@ class LidarClock:
         self.boot, self.unix_minus_boot, self.packet_s = boot, unix_minus_boot, float(packet_s)
         self.reference_s = reference_s
         self.detected_after = 0                      # packets `auto` needed (0: not auto / not yet)
+        self.detected_least_delay_s: dict[str, float] = {}   # auto's evidence: least delay vs each clock
         self.utc_source = ""
         self._utc = UtcOffset()                      # recent SYSTEM_TIME samples: UTC − boot at any boot time
         self._utc_last = None                        # the last value unix_minus_boot() gave
@@ -392,6 +393,7 @@ class LidarClock:
             d_sim = float(np.min(wrap_hour(arr - end)))
             u = np.array([self._unix_minus_boot(m, a) for (_, m, _), a in zip(seen, arr)])
             d_gps = float(np.min(wrap_hour(arr + u - end)))
+            self.detected_least_delay_s = {"sim": round(d_sim, 6), "gps": round(d_gps, 6)}
             cands = [(abs(d), k) for d, k in ((d_sim, "sim"), (d_gps, "gps")) if -MATCH_S <= d <= MATCH_S]
             if cands:
                 kind = min(cands)[1]

@@ -657,7 +657,8 @@ class LidarDriver:
                                                    if self.ingress.pinned else None)),
                     "clock": {"kind": rep.kind, "offset_s": rep.offset_s, "delay_ms": rep.delay_ms,
                               "jitter_ms": rep.jitter_ms, "utc_source": rep.source, "hour_wraps": rep.rewraps,
-                              "detected_after_packets": self.clock.detected_after},
+                              "detected_after_packets": self.clock.detected_after,
+                              "detected_least_delay_s": self.clock.detected_least_delay_s},
                     "last_error": c.last_error}
 
     def degradation(self) -> list[str]:
