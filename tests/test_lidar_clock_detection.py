@@ -70,6 +70,8 @@ def test_auto_finds_the_clock_within_a_rotation_and_times_the_returns(sitl_link,
             eraser.close()
     clock = summary["clock"]
     assert clock["kind"] == kind and clock["detected_after_packets"] <= PACKETS_PER_ROTATION
+    if kind in ("sim", "gps"):                       # the evidence: the least delay against that clock
+        assert abs(clock["detected_least_delay_s"][kind]) <= 0.5, clock
     assert summary["rejected_total"] == 0 and summary["rotations"]["with_holes"] == 0, summary
     if kind == "sensor":
         assert clock["hour_wraps"] == 1 and clock["offset_s"] == pytest.approx(-3597.0, abs=0.03)

@@ -219,4 +219,5 @@ def test_auto_waits_out_a_burst_of_late_packets_before_it_decides():
             decided_at = k
     # decided once packets within MATCH_S of their firing came (the burst's tail: 0.5 s late), not on its head
     assert clock.kind == "gps" and (0.85 - MATCH_S) / period <= decided_at <= 0.85 / period, (clock.kind, decided_at)
+    assert 0.0 < clock.detected_least_delay_s["gps"] <= MATCH_S < abs(clock.detected_least_delay_s["sim"])
     assert max(abs(t - (2.0 + k * period)) for k, t in enumerate(got) if t is not None) < 1e-6
