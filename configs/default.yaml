@@ -95,6 +95,7 @@ explorer:  # The explorer observation and reward term (mission/perception/explor
   extent_m: 800.0  # half-side of the origin-centred square the grids track; points and positions beyond are ignored
   height_scale_m: 10.0  # heights are reported as (max up of the cell - vehicle up) / this, clipped to [-2, 1]
   visits_full: 3  # a cell visited this many times reads 1 in the visited channel
+  view_gain: false  # add 3 view-gain channels to obs['grids'] (mission/perception/viewgain.py): how much unknown space a scan one move away would see, given the map and the free space the scans so far looked through
   novelty_reward: 0.0  # β: reward per newly occupied voxel (edge voxel_m), added to Eq. 6-8 (0 = the paper's reward)
   voxel_m: 1.0  # edge of the voxels that the novelty reward counts (NED grid, as env.coverage_cell_m)
   shield: false  # add obs['allowed'] (mission/perception/shield.py): Q-policies take only moves whose corridor the map shows free and that stay within the altitude limits, in training and in flight
