@@ -19,6 +19,7 @@ import argparse
 import json
 import os
 import pathlib
+import sys
 import time
 
 import numpy as np
@@ -27,14 +28,14 @@ TARGET_P99_MS, TARGET_FILE_BYTES = 2.0, 2 * 2 ** 20
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 
 
-def bench(config: str, policy: str, runtime: str, steps: int, seed: int) -> dict:
+def bench(config: str, policy: str, runtime: str, steps: int, seed: int, overrides: tuple[str, ...] = ()) -> dict:
     from mission.decision.runtimes import load_policy
     from mission.perception import Observer
     from sim.env import LidarMappingEnv
     from mission.config import load_config
     if hasattr(os, "sched_setaffinity"):
         os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})      # one core, as the companion
-    cfg = load_config(config, [f"mdp.max_steps={steps}"])
+    cfg = load_config(config, [*overrides, f"mdp.max_steps={steps}"])
     model = pathlib.Path(policy).with_suffix(".onnx" if runtime == "onnx" else ".ts")
     pol = load_policy(str(model), cfg, torch_threads=1)
     env = LidarMappingEnv(cfg)
@@ -77,6 +78,8 @@ def bench(config: str, policy: str, runtime: str, steps: int, seed: int) -> dict
 def main(argv: list[str] | None = None, prog: str = "aerolidar bench explorer") -> int:
     ap = argparse.ArgumentParser(prog=prog, description=__doc__.splitlines()[0])
     ap.add_argument("--config", default=str(ROOT / "configs" / "explorer.yaml"))
+    ap.add_argument("--set", metavar="KEY=VALUE", action="append", default=[], dest="overrides",
+                    help="override one config value (repeatable), e.g. --set explorer.view_gain=true")
     ap.add_argument("--policy", default=str(ROOT / "policy" / "pretrained" / "default"),
                     help="exported policy stem (NAME.onnx / NAME.ts with NAME.json)")
     ap.add_argument("--runtime", choices=("onnx", "torchscript"), default="onnx")
@@ -84,7 +87,12 @@ def main(argv: list[str] | None = None, prog: str = "aerolidar bench explorer") 
     ap.add_argument("--seed", type=int, default=1000000, help="held-out reset seed of the episode")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
-    r = bench(args.config, args.policy, args.runtime, args.steps, args.seed)
+    from mission.decision.runtimes import PolicyLoadError
+    try:
+        r = bench(args.config, args.policy, args.runtime, args.steps, args.seed, tuple(args.overrides))
+    except PolicyLoadError as e:
+        print(f"{prog}: {e}", file=sys.stderr)
+        return 2
     if args.json:
         print(json.dumps(r, indent=2))
         return 0

@@ -159,3 +159,15 @@ def test_a_policy_without_the_view_gain_channels_is_refused_by_a_config_with_the
     from mission.decision.runtimes import PolicyLoadError, load_policy
     with pytest.raises(PolicyLoadError, match="view_gain"):
         load_policy("policy/pretrained/default.onnx", _explorer_cfg())
+
+
+def test_bench_explorer_takes_config_overrides_to_the_policy_check():
+    import json
+    import subprocess
+    import sys
+    run = [sys.executable, "-m", "aerolidar", "bench", "explorer", "--steps", "2"]   # a child: it pins one core
+    ok = subprocess.run(run + ["--json"], capture_output=True, text=True, timeout=120)
+    assert ok.returncode == 0 and json.loads(ok.stdout)["steps"] >= 1, ok.stderr[-2000:]
+    refused = subprocess.run(run + ["--set", "explorer.view_gain=true"], capture_output=True, text=True, timeout=120)
+    assert refused.returncode == 2 and "explorer.view_gain adds 3 channels" in refused.stderr, refused.stderr[-2000:]
+    assert "Traceback" not in refused.stderr
