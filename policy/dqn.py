@@ -112,18 +112,18 @@ class Learner:
         from policy.files import PolicyFileError, check_spec, load_q_network
         net, spec = load_q_network(path)
         state = net.state_dict()
-        added = self.spec.grid_channels - net.spec.grid_channels
-        if net.spec.grid_channels and added > 0 and replace(net.spec, grid_channels=self.spec.grid_channels) == self.spec:
-            # the config adds the view-gain channels to a policy saved without them: they enter through zero
-            # weights, so the warm start's Q-values are exactly the saved policy's until training moves them
-            check_spec(spec, replace(cfg, explorer=replace(cfg.explorer, view_gain=False)), path)
+        # a policy saved without the view-gain channels, into a config with them: it is checked as the config
+        # it was trained in, and the new channels enter through zero weights, so the warm start's Q-values are
+        # exactly the saved policy's until training moves them
+        widen = 0 < net.spec.grid_channels < self.spec.grid_channels
+        check_spec(spec, replace(cfg, explorer=replace(cfg.explorer, view_gain=False)) if widen else cfg, path)
+        if widen and replace(net.spec, grid_channels=self.spec.grid_channels) == self.spec:
             w = state["grid_encoder.0.weight"]                                # (out, C_saved, 3, 3)
+            added = self.spec.grid_channels - net.spec.grid_channels
             state["grid_encoder.0.weight"] = torch.cat([w, w.new_zeros(w.shape[0], added, *w.shape[2:])], 1)
         elif net.spec != self.spec:
             raise PolicyFileError(f"train.init_policy {path}: its network {net.spec} differs from this "
                                   f"config's {self.spec}")
-        else:
-            check_spec(spec, cfg, path)
         self.q_net.load_state_dict(state)
 
     def update(self, beta: float) -> dict:

@@ -239,9 +239,9 @@ class StandInVelodyne:
             return SensorClock("sensor", round(self.sensor_uptime_s - self._boot_at_start, 6))
         with self._utc_lock:
             target, rate = self._utc.at(boot_now), self._utc.rate
-        source = "SYSTEM_TIME" if target is not None else "host clock"
+        source = "SYSTEM_TIME"
         if target is None:
-            target, rate = time.time() - boot_now, 0.0
+            source, target, rate = "host clock", time.time() - boot_now, 0.0
         before, self._applied = self._applied, slewed_offset(self._applied, target, boot_now, rate)
         offset, at = self._applied
         if source != self.utc_source:

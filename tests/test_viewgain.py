@@ -144,6 +144,11 @@ def test_warm_start_adds_the_view_gain_channels_through_zero_weights(tmp_path):
                              f"train.init_policy={tmp_path / 'six' / 'policy.pt'}")
     with pytest.raises(PolicyFileError, match="explorer.cell_m"):
         Learner(other)
+    smaller = make_tiny_config(tmp_path, "explorer.enabled=true", "explorer.shield=true", "explorer.grid_cells=5",
+                               "explorer.coarse_factor=3", "explorer.view_gain=true",
+                               f"train.init_policy={tmp_path / 'six' / 'policy.pt'}")
+    with pytest.raises(PolicyFileError, match="explorer.grid_cells"):      # the setting named, not the network
+        Learner(smaller)
     from mission.config import load_config
     from mission.decision.runtimes import observation_for
     from policy.files import save_policy
