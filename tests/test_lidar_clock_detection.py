@@ -1,5 +1,6 @@
 """`lidar.time_source: auto` against the simulator stamping as each kind of real sensor: the right clock is
-found within the first rotation and every return's time is right on the autopilot's boot clock."""
+found within the first rotation judged (a free-running one, the verdict when no clock matches, after
+``SENSOR_EVIDENCE_S`` of packets) and every return's time is right on the autopilot's boot clock."""
 from __future__ import annotations
 
 import math
@@ -10,6 +11,7 @@ import numpy as np
 import pytest
 
 from mission.config import Config
+from mission.lidar.clock import SENSOR_EVIDENCE_S
 
 PACKETS_PER_ROTATION = 75             # VLP-16, 0.2° at 10 Hz
 
@@ -53,7 +55,7 @@ class _StampEraser:
 def test_auto_finds_the_clock_within_a_rotation_and_times_the_returns(sitl_link, kind):
     cfg = Config()
     cfg.lidar.sim_clock = "gps" if kind == "receive" else kind
-    cfg.lidar.sim_sensor_uptime_s = 3597.0           # a free-running sensor wraps its hour 3 s after boot
+    cfg.lidar.sim_sensor_uptime_s = 3594.0           # a free-running sensor wraps its hour 6 s after boot (after auto)
     eraser = None
     try:
         with sitl_link(cfg, speedup=2.0) as s:
@@ -61,7 +63,7 @@ def test_auto_finds_the_clock_within_a_rotation_and_times_the_returns(sitl_link,
             eraser = _StampEraser(s.lidar_port, port) if kind == "receive" else None
             drv, link = s.lidar_driver(f"udp:127.0.0.1:{port}"), s.link
             rots, received_at = [], []
-            while len(rots) < 3 or (kind == "sensor" and rots[-1].time_s[0] < 3.5):
+            while len(rots) < 3 or (kind == "sensor" and rots[-1].time_s[0] < 6.5):
                 rots.append(drv.next_rotation(link.poses.latest_time_s, 5.0, 2.0))
                 received_at.append(s.sitl.t)
             summary = drv.summary()
@@ -69,12 +71,15 @@ def test_auto_finds_the_clock_within_a_rotation_and_times_the_returns(sitl_link,
         if eraser is not None:
             eraser.close()
     clock = summary["clock"]
-    assert clock["kind"] == kind and clock["detected_after_packets"] <= PACKETS_PER_ROTATION
+    judged = PACKETS_PER_ROTATION                    # packets judged against the clocks before the verdict
+    if kind == "sensor":                             # SENSOR_EVIDENCE_S of packets, at 10 rotations per autopilot s
+        judged *= 1.1 * (1 + 10 * 2.0 * SENSOR_EVIDENCE_S)
+    assert clock["kind"] == kind and clock["detected_after_packets"] <= judged, clock
     if kind in ("sim", "gps"):                       # the evidence: the least delay against that clock
         assert abs(clock["detected_least_delay_s"][kind]) <= 0.5, clock
     assert summary["rejected_total"] == 0 and summary["rotations"]["with_holes"] == 0, summary
     if kind == "sensor":
-        assert clock["hour_wraps"] == 1 and clock["offset_s"] == pytest.approx(-3597.0, abs=0.03)
+        assert clock["hour_wraps"] == 1 and clock["offset_s"] == pytest.approx(-3594.0, abs=0.03)
     spin = 2 * math.pi * cfg.lidar.rotation_hz
     # exact where the stamps map exactly (0.01° block azimuths: ≤ 3 µs); else within the least receive delay
     tol = 1e-5 if kind in ("sim", "gps") else 0.03

@@ -221,3 +221,41 @@ def test_auto_waits_out_a_burst_of_late_packets_before_it_decides():
     assert clock.kind == "gps" and (0.85 - MATCH_S) / period <= decided_at <= 0.85 / period, (clock.kind, decided_at)
     assert 0.0 < clock.detected_least_delay_s["gps"] <= MATCH_S < abs(clock.detected_least_delay_s["sim"])
     assert max(abs(t - (2.0 + k * period)) for k, t in enumerate(got) if t is not None) < 1e-6
+
+
+def test_auto_does_not_take_a_catching_up_gps_sensor_for_a_free_running_one():
+    """Beside two busy loops, 1 PX4 flight in 8 (2026-12-22) took the GPS-synced stand-in for a free-running
+    sensor, deciding on its first 12 packets. The stand-in had stalled, and it sent what fired meanwhile while
+    the host kept preempting it: late, but spread out (here at 1.6× the firing rate), so not a burst. `sensor`
+    is the verdict left when no clock matches; `auto` gives it only on SENSOR_EVIDENCE_S of packets, against the
+    least delay of all of them, so the packets on time after the catch-up find the GPS sync."""
+    from mission.lidar.clock import MATCH_S, SENSOR_EVIDENCE_S, BootClock, LidarClock
+    period, m0, u = 1.3e-3, time.monotonic(), 1797500000.25         # UTC − boot of the autopilot
+    boot = BootClock(lambda: [(m0 + 0.02 * k, 0.02 * k) for k in range(-100, 500)])     # boot = mono − m0
+    clock = LidarClock("auto", boot, unix_minus_boot=lambda: (2.0, u), packet_s=period)
+    got, decided_at = [], None
+    for k in range(3000):
+        fired = 2.0 + k * period                                   # boot s of the packet's first firing
+        arrival = max(2.8 + 0.8e-3 * k, fired + period + 2e-4)     # stalled 0.8 s, then catching up at 1.6×
+        got.append(clock.boot_s((fired + u) % 3600.0, m0 + arrival))
+        if decided_at is None and clock.kind is not None:
+            decided_at = k
+    assert clock.kind == "gps", (clock.kind, decided_at, clock.detected_least_delay_s)
+    assert abs(clock.detected_least_delay_s["gps"]) <= MATCH_S < abs(clock.detected_least_delay_s["sim"])
+    assert 2.8 + 0.8e-3 * decided_at - 2.8 <= SENSOR_EVIDENCE_S     # found within the evidence a `sensor` needs
+    assert max(abs(t - (2.0 + k * period)) for k, t in enumerate(got) if t is not None) < 1e-6
+
+
+def test_auto_takes_a_free_running_sensor_on_a_second_of_packets():
+    """A free-running count (its hour 1,234.5 s off UTC and boot time): `sensor`, once SENSOR_EVIDENCE_S of its
+    packets matched neither clock; its returns are then timed by the least delay (the floor, 0.2 ms here)."""
+    from mission.lidar.clock import SENSOR_EVIDENCE_S, BootClock, LidarClock
+    period, m0, u = 1.3e-3, time.monotonic(), 1797500000.25
+    boot = BootClock(lambda: [(m0 + 0.02 * k, 0.02 * k) for k in range(-100, 500)])
+    clock = LidarClock("auto", boot, unix_minus_boot=lambda: (2.0, u), packet_s=period)
+    got = []
+    for k in range(1200):
+        fired = 2.0 + k * period
+        got.append(clock.boot_s((fired + 1234.5) % 3600.0, m0 + fired + period + 2e-4 + 1e-3 * (k % 7 == 3)))
+    assert clock.kind == "sensor" and clock.detected_after_s >= SENSOR_EVIDENCE_S, clock.detected_after_s
+    assert clock.detected_after_s <= SENSOR_EVIDENCE_S + 0.05 and got[-1] == pytest.approx(2.0 + 1199 * period, abs=3e-4)

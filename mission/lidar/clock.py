@@ -22,11 +22,12 @@ firing (:mod:`mission.lidar.velodyne`). What "the hour" means depends on how the
 * ``auto`` -- decided from the first :data:`DETECT_PACKETS` packets once the autopilot's clock is
   known (see :meth:`LidarClock.detect`): stamps that do not advance in packet periods → ``receive``;
   least delay within :data:`MATCH_S` of the boot clock → ``sim``; of UTC → ``gps`` (it waits up to
-  :data:`UTC_WAIT_S` for SYSTEM_TIME to bring the autopilot's UTC); else ``sensor`` -- unless the packets came
-  in a burst (arrivals spanning under half their stamps: a sender that stalled sends what fired meanwhile
-  at once, late), which holds no delay floor: it waits (up to UTC_WAIT_S) for packets on time. A free-running
-  sensor whose count happens to lie within MATCH_S of boot time or UTC is taken for that clock (an
-  error of at most MATCH_S): on a real drone set the kind you wired.
+  :data:`UTC_WAIT_S` for SYSTEM_TIME to bring the autopilot's UTC); else ``sensor``. That verdict is what is
+  left when no clock matches, and late packets match none (a sender that stalled sends what fired meanwhile
+  late, in a burst or, preempted itself, spread out): so ``sensor`` needs :data:`SENSOR_EVIDENCE_S` of
+  packets judged by the least delay of all of them, and no burst among the newest (it waits up to
+  UTC_WAIT_S for packets on time). A free-running sensor whose count happens to lie within MATCH_S of boot
+  time or UTC is taken for that clock (an error of at most MATCH_S): on a real drone set the kind you wired.
 
 Times: ``mono`` is ``time.monotonic()`` (kernel receive stamps are converted to it), ``boot`` the
 autopilot's ``time_boot_ms`` in seconds, ``unix`` UTC seconds. :class:`BootClock` maps mono → boot from
@@ -49,6 +50,7 @@ DETECT_PACKETS = 12          # packets `auto` decides on (a VLP-16 rotation has 
 MATCH_S = 0.5                # least delay within ± this of a candidate clock: that clock (telemetry's own
                              # arrival delay, seen by Python rather than the kernel, makes boot_at early)
 UTC_WAIT_S = 3.0             # auto waits this long (wall) for SYSTEM_TIME's UTC before using the host clock
+SENSOR_EVIDENCE_S = 1.0      # auto calls a clock free-running only after this long (wall) of packets matched none
 SENSOR_WINDOW_S = 2.0        # boot seconds of packets the free-running offset is the floor of
 
 
@@ -250,8 +252,13 @@ class LidarClock:
             self.kind = "sim"
         self.boot, self.unix_minus_boot, self.packet_s = boot, unix_minus_boot, float(packet_s)
         self.reference_s = reference_s
-        self.detected_after = 0                      # packets `auto` needed (0: not auto / not yet)
+        self.detected_after = 0                      # packets `auto` judged against the clocks (0: not auto / not yet)
+        self.detected_after_s = 0.0                  # wall s from the first packet to the decision (unclocked)
         self.detected_least_delay_s: dict[str, float] = {}   # auto's evidence: least delay vs each clock
+        self._waiting_since: Optional[float] = None  # auto: the first packet's arrival (mono)
+        self._judged_since: Optional[float] = None   # auto: the first packet judged against the clocks (mono)
+        self._packets_seen = 0
+        self._judged_from = 0                        # auto: packets seen before the first one judged
         self.utc_source = ""
         self._utc = UtcOffset()                      # recent SYSTEM_TIME samples: UTC − boot at any boot time
         self._utc_last = None                        # the last value unix_minus_boot() gave
@@ -275,10 +282,13 @@ class LidarClock:
         block 0 azimuth is ``azimuth_cdeg`` (0.01°) that arrived at ``arrival_mono_s``; None while undecided."""
         if self.kind is None:
             self._seen.append((float(stamp_s), float(arrival_mono_s), float(azimuth_cdeg)))
+            self._packets_seen += 1
+            if self._waiting_since is None:
+                self._waiting_since = float(arrival_mono_s)
             n = len(self._seen)                      # decide on packet 12, then every 12th while waiting
             if n < DETECT_PACKETS or n % DETECT_PACKETS or not self.detect():
                 if n >= 4 * DETECT_PACKETS and n % DETECT_PACKETS == 0:
-                    del self._seen[1:DETECT_PACKETS + 1]     # the first stays: how long auto has waited
+                    del self._seen[:DETECT_PACKETS]  # judged already: their least delays are kept
                 return None
         arr = self.boot.boot_at(arrival_mono_s) if self.boot is not None else None
         self.arrival = (arrival_mono_s, arr)
@@ -373,9 +383,10 @@ class LidarClock:
     # ------------------------------------------------------------------ auto
     def detect(self, force: bool = False) -> bool:
         """Decide ``kind`` from the packets seen so far (``auto``); False if the autopilot's clock is not known
-        yet (or, unless ``force``, while it waits for SYSTEM_TIME's UTC)."""
+        yet or, unless ``force``, while it waits for SYSTEM_TIME's UTC or for the evidence ``sensor`` needs
+        (module doc). The least delays against each clock are kept over every packet judged."""
         if self.boot is None:
-            self.kind, self.detected_after = "sim", len(self._seen)
+            self.kind, self.detected_after = "sim", self._packets_seen
             return True
         seen = self._seen
         arr = [self.boot.boot_at(m) for _, m, _ in seen]
@@ -383,24 +394,31 @@ class LidarClock:
             return False
         stamps = np.array([s for s, _, _ in seen])
         arr = np.array(arr, dtype=np.float64)
-        if not force and self.unix_minus_boot() is None and seen[-1][1] - seen[0][1] < UTC_WAIT_S:
+        waited = seen[-1][1] - self._waiting_since
+        if not force and self.unix_minus_boot() is None and waited < UTC_WAIT_S:
             return False                             # no UTC from the autopilot yet: wait for SYSTEM_TIME
+        if self._judged_since is None:               # from here on the packets are judged
+            self._judged_since, self._judged_from = seen[0][1], self._packets_seen - len(seen)
         kind = "sensor"
         if not _advances_in_periods(stamps, self.packet_s):
             kind = "receive"
         else:
             end = stamps + self.packet_s
-            d_sim = float(np.min(wrap_hour(arr - end)))
             u = np.array([self._unix_minus_boot(m, a) for (_, m, _), a in zip(seen, arr)])
-            d_gps = float(np.min(wrap_hour(arr + u - end)))
-            self.detected_least_delay_s = {"sim": round(d_sim, 6), "gps": round(d_gps, 6)}
-            cands = [(abs(d), k) for d, k in ((d_sim, "sim"), (d_gps, "gps")) if -MATCH_S <= d <= MATCH_S]
+            least = self.detected_least_delay_s
+            for k, d in (("sim", wrap_hour(arr - end)), ("gps", wrap_hour(arr + u - end))):
+                d = float(np.min(d))                 # a delay's floor: the least of every packet judged
+                least[k] = round(min(d, least.get(k, math.inf)), 6)
+            cands = [(abs(d), k) for k, d in least.items() if -MATCH_S <= d <= MATCH_S]
             if cands:
                 kind = min(cands)[1]
-            elif not force and _in_a_burst(stamps[-DETECT_PACKETS:], arr[-DETECT_PACKETS:]) \
-                    and seen[-1][1] - seen[0][1] < UTC_WAIT_S:
-                return False                         # late all at once: no delay floor in them yet
-        self.kind, self.detected_after = kind, len(seen)
+            else:
+                judged = seen[-1][1] - self._judged_since
+                if not force and (judged < SENSOR_EVIDENCE_S or judged < UTC_WAIT_S and _in_a_burst(
+                        stamps[-DETECT_PACKETS:], arr[-DETECT_PACKETS:])):
+                    return False                     # late packets match no clock: wait for ones on time
+        self.kind, self.detected_after = kind, self._packets_seen - self._judged_from
+        self.detected_after_s = round(seen[-1][1] - self._waiting_since, 6)
         replay, self._seen = seen[-DETECT_PACKETS:], []
         for s, m, a in replay:                       # seed the offset floor / delay statistics (recent ones only)
             self.boot_s(s, m, a)

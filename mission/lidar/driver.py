@@ -658,6 +658,7 @@ class LidarDriver:
                     "clock": {"kind": rep.kind, "offset_s": rep.offset_s, "delay_ms": rep.delay_ms,
                               "jitter_ms": rep.jitter_ms, "utc_source": rep.source, "hour_wraps": rep.rewraps,
                               "detected_after_packets": self.clock.detected_after,
+                              "detected_after_s": self.clock.detected_after_s,
                               "detected_least_delay_s": self.clock.detected_least_delay_s},
                     "last_error": c.last_error}
 
