@@ -200,27 +200,42 @@ def test_packets_cast_after_a_stall_are_stamped_at_their_own_firing_time():
         assert np.all(np.abs(rate - 1.0) <= 0.08), (b0, b1, rate)    # stamps advance with the firings (±8 %)
 
 
+_PERIOD, _UTC_MINUS_BOOT = 1.3e-3, 1797500000.25      # a VLP-16 packet's duration; the autopilot's UTC − boot
+
+
+def _fed_auto_clock(n: int, arrival_of, stamp_of=lambda fired: (fired + _UTC_MINUS_BOOT) % 3600.0):
+    """`auto` fed n packets fired every packet period from boot 2.0 s (GPS-synced stamps unless ``stamp_of``),
+    packet k arriving at boot ``arrival_of(k, fired)`` (boot = mono − m0): (clock, each boot_s, packet decided at)."""
+    from mission.lidar.clock import BootClock, LidarClock
+    m0 = time.monotonic()
+    boot = BootClock(lambda: [(m0 + 0.02 * k, 0.02 * k) for k in range(-100, 500)])
+    clock = LidarClock("auto", boot, unix_minus_boot=lambda: (2.0, _UTC_MINUS_BOOT), packet_s=_PERIOD)
+    got, decided_at = [], None
+    for k in range(n):
+        fired = 2.0 + k * _PERIOD                                  # boot s of the packet's first firing
+        got.append(clock.boot_s(stamp_of(fired), m0 + arrival_of(k, fired)))
+        if decided_at is None and clock.kind is not None:
+            decided_at = k
+    return clock, got, decided_at
+
+
+def _worst_time_error_s(got: list) -> float:
+    return max(abs(t - (2.0 + k * _PERIOD)) for k, t in enumerate(got) if t is not None)
+
+
 def test_auto_waits_out_a_burst_of_late_packets_before_it_decides():
     """The stand-in's first cast loaded numba's kernels (0.7-1.2 s), and the packets fired meanwhile arrived in one
     burst, the first 0.85 s late: none of the 12 that `auto` decided on was on time, their least delay matched
     neither clock, and a GPS-synced sensor was taken for a free-running one. Packets whose arrivals span much
     less than their stamps came in a burst: `auto` waits for packets nearer their firing time."""
-    from mission.lidar.clock import MATCH_S, BootClock, LidarClock
-    period, m0, u = 1.3e-3, time.monotonic(), 1797500000.25         # UTC − boot of the autopilot
-    boot = BootClock(lambda: [(m0 + 0.02 * k, 0.02 * k) for k in range(-100, 500)])     # boot = mono − m0
-    clock = LidarClock("auto", boot, unix_minus_boot=lambda: (2.0, u), packet_s=period)
-    got, decided_at = [], None
-    for k in range(1200):
-        fired = 2.0 + k * period                                   # boot s of the packet's first firing
-        late = fired < 2.85                                        # fired while the sender stalled: one burst
-        arrival = 2.85 + 1e-6 * k if late else fired + period + 2e-4
-        got.append(clock.boot_s((fired + u) % 3600.0, m0 + arrival))
-        if decided_at is None and clock.kind is not None:
-            decided_at = k
+    from mission.lidar.clock import MATCH_S
+    # fired while the sender stalled (before 2.85 s): one burst at 2.85 s; then each on time
+    clock, got, decided_at = _fed_auto_clock(1200, lambda k, fired: 2.85 + 1e-6 * k if fired < 2.85
+                                             else fired + _PERIOD + 2e-4)
     # decided once packets within MATCH_S of their firing came (the burst's tail: 0.5 s late), not on its head
-    assert clock.kind == "gps" and (0.85 - MATCH_S) / period <= decided_at <= 0.85 / period, (clock.kind, decided_at)
+    assert clock.kind == "gps" and (0.85 - MATCH_S) / _PERIOD <= decided_at <= 0.85 / _PERIOD, (clock.kind, decided_at)
     assert 0.0 < clock.detected_least_delay_s["gps"] <= MATCH_S < abs(clock.detected_least_delay_s["sim"])
-    assert max(abs(t - (2.0 + k * period)) for k, t in enumerate(got) if t is not None) < 1e-6
+    assert _worst_time_error_s(got) < 1e-6
 
 
 def test_auto_does_not_take_a_catching_up_gps_sensor_for_a_free_running_one():
@@ -229,33 +244,21 @@ def test_auto_does_not_take_a_catching_up_gps_sensor_for_a_free_running_one():
     the host kept preempting it: late, but spread out (here at 1.6× the firing rate), so not a burst. `sensor`
     is the verdict left when no clock matches; `auto` gives it only on SENSOR_EVIDENCE_S of packets, against the
     least delay of all of them, so the packets on time after the catch-up find the GPS sync."""
-    from mission.lidar.clock import MATCH_S, SENSOR_EVIDENCE_S, BootClock, LidarClock
-    period, m0, u = 1.3e-3, time.monotonic(), 1797500000.25         # UTC − boot of the autopilot
-    boot = BootClock(lambda: [(m0 + 0.02 * k, 0.02 * k) for k in range(-100, 500)])     # boot = mono − m0
-    clock = LidarClock("auto", boot, unix_minus_boot=lambda: (2.0, u), packet_s=period)
-    got, decided_at = [], None
-    for k in range(3000):
-        fired = 2.0 + k * period                                   # boot s of the packet's first firing
-        arrival = max(2.8 + 0.8e-3 * k, fired + period + 2e-4)     # stalled 0.8 s, then catching up at 1.6×
-        got.append(clock.boot_s((fired + u) % 3600.0, m0 + arrival))
-        if decided_at is None and clock.kind is not None:
-            decided_at = k
+    from mission.lidar.clock import MATCH_S, SENSOR_EVIDENCE_S
+    # stalled 0.8 s, then catching up at 1.6× the firing rate until on time
+    clock, got, decided_at = _fed_auto_clock(3000, lambda k, fired: max(2.8 + 0.8e-3 * k, fired + _PERIOD + 2e-4))
     assert clock.kind == "gps", (clock.kind, decided_at, clock.detected_least_delay_s)
     assert abs(clock.detected_least_delay_s["gps"]) <= MATCH_S < abs(clock.detected_least_delay_s["sim"])
-    assert 2.8 + 0.8e-3 * decided_at - 2.8 <= SENSOR_EVIDENCE_S     # found within the evidence a `sensor` needs
-    assert max(abs(t - (2.0 + k * period)) for k, t in enumerate(got) if t is not None) < 1e-6
+    assert 0.8e-3 * decided_at <= SENSOR_EVIDENCE_S            # found within the evidence a `sensor` verdict needs
+    assert _worst_time_error_s(got) < 1e-6
 
 
 def test_auto_takes_a_free_running_sensor_on_a_second_of_packets():
     """A free-running count (its hour 1,234.5 s off UTC and boot time): `sensor`, once SENSOR_EVIDENCE_S of its
     packets matched neither clock; its returns are then timed by the least delay (the floor, 0.2 ms here)."""
-    from mission.lidar.clock import SENSOR_EVIDENCE_S, BootClock, LidarClock
-    period, m0, u = 1.3e-3, time.monotonic(), 1797500000.25
-    boot = BootClock(lambda: [(m0 + 0.02 * k, 0.02 * k) for k in range(-100, 500)])
-    clock = LidarClock("auto", boot, unix_minus_boot=lambda: (2.0, u), packet_s=period)
-    got = []
-    for k in range(1200):
-        fired = 2.0 + k * period
-        got.append(clock.boot_s((fired + 1234.5) % 3600.0, m0 + fired + period + 2e-4 + 1e-3 * (k % 7 == 3)))
-    assert clock.kind == "sensor" and clock.detected_after_s >= SENSOR_EVIDENCE_S, clock.detected_after_s
-    assert clock.detected_after_s <= SENSOR_EVIDENCE_S + 0.05 and got[-1] == pytest.approx(2.0 + 1199 * period, abs=3e-4)
+    from mission.lidar.clock import SENSOR_EVIDENCE_S
+    clock, got, _ = _fed_auto_clock(1200, lambda k, fired: fired + _PERIOD + 2e-4 + 1e-3 * (k % 7 == 3),
+                                    stamp_of=lambda fired: (fired + 1234.5) % 3600.0)
+    assert clock.kind == "sensor" and SENSOR_EVIDENCE_S <= clock.detected_after_s <= SENSOR_EVIDENCE_S + 0.05, \
+        clock.detected_after_s
+    assert got[-1] == pytest.approx(2.0 + 1199 * _PERIOD, abs=3e-4)
