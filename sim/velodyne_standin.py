@@ -61,6 +61,12 @@ CATCH_UP_ROTATIONS = 30      # a real sensor never stops firing: after a stall o
                              # every sequence is still cast and sent, up to 3 s of sensor time
 
 
+def offset_jumps(applied: Optional[tuple[float, float]], target_s: float, boot_s: float) -> bool:
+    """Whether :func:`slewed_offset` takes ``target_s`` outright: nothing applied yet, the target over 1 s away
+    (a new UTC source, a reboot) or the boot-time estimate over 1 s back."""
+    return applied is None or abs(target_s - applied[0]) > 1.0 or boot_s < applied[1] - 1.0
+
+
 def slewed_offset(applied: Optional[tuple[float, float]], target_s: float, boot_s: float,
                   rate: float = 0.0) -> tuple[float, float]:
     """``(offset s, boot s)``: the stamps' offset ``applied`` = (offset, boot time it was set at) moved toward
@@ -68,7 +74,7 @@ def slewed_offset(applied: Optional[tuple[float, float]], target_s: float, boot_
     the drift of the target (UTC − boot, s per boot s: a loaded SITL's boot clock runs up to 20 % slow of its
     UTC), which the offset follows on top of the slew. Nothing applied yet, or a jump of over 1 s (a new UTC
     source, a reboot), takes the target; the boot-time estimate stepping back a little moves nothing."""
-    if applied is None or abs(target_s - applied[0]) > 1.0 or boot_s < applied[1] - 1.0:
+    if offset_jumps(applied, target_s, boot_s):
         return target_s, boot_s
     offset, at = applied
     step = (MAX_SLEW + abs(rate)) * max(0.0, boot_s - at)
@@ -247,10 +253,14 @@ class StandInVelodyne:
         if source != self.utc_source:
             self.utc_source = source
             self.clock_log.append((source, boot_now, offset, target))
-        move = 0.0                                       # the offset's change per boot s since the last tick:
-        if before is not None and at > before[1]:        # packets cast now for firings since then get the
-            step = (offset - before[0]) / (at - before[1])   # offset of their own firing time (no step)
-            move = step if abs(step) <= MAX_SLEW + abs(rate) + 1e-9 else 0.0     # not across a jump
+        # The offset's change per boot s since the last tick: packets cast now for firings since then get the
+        # offset of their own firing time (no step). Clamped to the slew's bound: the difference of two ~1.8e9 s
+        # offsets carries their rounding (2.4e-7 s per ulp), which read as a jump at full slew and stepped the
+        # stamps by the whole tick's slew (0.4-0.9 ms under load: azimuth refusals).
+        move = 0.0
+        if before is not None and at > before[1] and not offset_jumps(before, target, boot_now):
+            bound = MAX_SLEW + abs(rate)
+            move = min(max((offset - before[0]) / (at - before[1]), -bound), bound)
         return SensorClock("gps", round(offset, 6), move, at)
 
     def _tx(self) -> None:

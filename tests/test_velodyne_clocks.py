@@ -200,6 +200,37 @@ def test_packets_cast_after_a_stall_are_stamped_at_their_own_firing_time():
         assert np.all(np.abs(rate - 1.0) <= 0.08), (b0, b1, rate)    # stamps advance with the firings (±8 %)
 
 
+def test_the_stand_ins_stamps_do_not_step_when_its_offset_slews_at_full_rate():
+    """Under load the stand-in ticks irregularly (2-30 ms) while each new SYSTEM_TIME moves its UTC target; the
+    offset then slews at its bound (MAX_SLEW + the drift). The offset's change per tick, a difference of two
+    ~1.8e9 s floats (2.4e-7 s per ulp), came out above that bound, read as a jump, and the packets fired during
+    the tick got no move: stamps stepped by the tick's whole slew (0.82 ms here; 0.4-0.9 ms seen from PX4 beside
+    two busy loops, refused by the controller's azimuth check, ±2° = ±0.55 ms of spin)."""
+    import threading
+    import types
+    from mission.lidar.clock import UtcOffset
+    from sim.velodyne_standin import StandInVelodyne
+    rng = np.random.default_rng(0)
+    samples, _ = _loaded_sitl_system_time(60, drift=0.05)
+    me = types.SimpleNamespace(clock="gps", _utc=UtcOffset(), _utc_lock=threading.Lock(), _applied=None,
+                               utc_source="", clock_log=collections.deque(maxlen=64))
+    period = 24 * 55.296e-6                                       # a VLP-16 packet: 24 firing sequences
+    boot, n, fed, steps = 6.0, int(6.0 / period) + 1, 0, []
+    last = None
+    while boot < 50.0:
+        while fed < len(samples) and samples[fed][0] <= boot:
+            me._utc.add(*samples[fed])
+            fed += 1
+        boot += rng.choice([0.002, 0.002, 0.004, 0.01, 0.03]) + rng.normal(0.0, 5e-4)   # a loaded host's ticks
+        clock = StandInVelodyne._sensor_clock(me, boot)
+        while (n + 1) * period <= boot:                           # the packets completed by this tick
+            stamp = float(clock.stamp_s(n * period))
+            if last is not None:
+                steps.append(stamp - last - period)               # beyond the packet's own duration
+            last, n = stamp, n + 1
+    assert len(steps) > 30000 and float(np.max(np.abs(steps))) < 0.3e-3, float(np.max(np.abs(steps)))
+
+
 _PERIOD, _UTC_MINUS_BOOT = 1.3e-3, 1797500000.25      # a VLP-16 packet's duration; the autopilot's UTC − boot
 
 
