@@ -177,18 +177,24 @@ def test_the_stand_ins_gps_offset_follows_a_loaded_sitls_drift_without_a_jump():
     assert np.abs(err[7000:]).max() < 2e-3              # on UTC from boot 15 s (the first 0.2 s gap closes at 2 %/s)
 
 
+def _gps_stand_in_state():
+    """What :meth:`StandInVelodyne._sensor_clock` reads and writes of a GPS-synced stand-in, without its threads
+    and link: the SYSTEM_TIME estimate, the applied offset, the UTC source and its log."""
+    import threading
+    import types
+    from mission.lidar.clock import UtcOffset
+    return types.SimpleNamespace(clock="gps", _utc=UtcOffset(), _utc_lock=threading.Lock(), _applied=None,
+                                 utc_source="", clock_log=collections.deque(maxlen=64))
+
+
 def test_packets_cast_after_a_stall_are_stamped_at_their_own_firing_time():
     """The stand-in casts every sequence it missed in one go after a stall of its thread (a loaded host). Its
     stamps' offset moved meanwhile; stamped with the new offset, the first packet after the stall stepped by
     the offset's change (0.2 s of stall at 5 %/s: 10 ms, 3,600 × 0.01° of azimuth) and the controller refused it.
     The clock of each tick carries the offset's move since the last one, so the stamps run on without a step."""
-    import threading
-    import types
-    from mission.lidar.clock import UtcOffset
     from sim.velodyne_standin import StandInVelodyne
     samples, _ = _loaded_sitl_system_time(40, drift=0.05)
-    me = types.SimpleNamespace(clock="gps", _utc=UtcOffset(), _utc_lock=threading.Lock(), _applied=None,
-                               utc_source="", clock_log=collections.deque(maxlen=64))
+    me = _gps_stand_in_state()
     for b, u in samples[:6]:
         me._utc.add(b, u)
     ticks = [6.0 + 0.002 * k for k in range(200)] + [6.6 + 0.002 * k for k in range(50)]   # a 0.2 s stall
@@ -206,14 +212,10 @@ def test_the_stand_ins_stamps_do_not_step_when_its_offset_slews_at_full_rate():
     ~1.8e9 s floats (2.4e-7 s per ulp), came out above that bound, read as a jump, and the packets fired during
     the tick got no move: stamps stepped by the tick's whole slew (0.82 ms here; 0.4-0.9 ms seen from PX4 beside
     two busy loops, refused by the controller's azimuth check, ±2° = ±0.55 ms of spin)."""
-    import threading
-    import types
-    from mission.lidar.clock import UtcOffset
     from sim.velodyne_standin import StandInVelodyne
     rng = np.random.default_rng(0)
     samples, _ = _loaded_sitl_system_time(60, drift=0.05)
-    me = types.SimpleNamespace(clock="gps", _utc=UtcOffset(), _utc_lock=threading.Lock(), _applied=None,
-                               utc_source="", clock_log=collections.deque(maxlen=64))
+    me = _gps_stand_in_state()
     period = 24 * 55.296e-6                                       # a VLP-16 packet: 24 firing sequences
     boot, n, fed, steps = 6.0, int(6.0 / period) + 1, 0, []
     last = None
