@@ -99,7 +99,7 @@ def test_fly_px4_sitl_with_a_gps_synced_velodyne(px4_sitl_instance, tmp_path, ca
     assert lidar["rejected_total"] <= 1e-3 * lidar["packets"], why
     assert lidar["rejected_total"] == sum(lidar["rejected"][k] for k in ("azimuth", "late", "duplicate")), why
     load = ("LIDAR datagrams rejected (", "rotations with missing packets", "rotations broken by lost packets")
-    assert s["status"] == "completed" or all(r.split(None, 1)[1].startswith(load) for r in s["degraded"]), s["degraded"]
+    assert s["status"] == "completed" or all(r.split(None, 1)[-1].startswith(load) for r in s["degraded"]), s["degraded"]
     assert s["collisions"] == 0 and s["points"] > 1000
     assert lidar["clock"]["kind"] == "gps", (lidar["clock"], list(standin.clock_log))  # `auto` finds the GPS sync
     assert "not reached in" not in log, log[-3000:]
