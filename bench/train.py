@@ -14,7 +14,9 @@
 
 4. **Why, in numbers** (what bounds the targets on this machine): the learner's floating-point operations
    per gradient step (``torch.utils.flop_counter``), this core's sgemm peak (a 512² matmul, one thread) and
-   the gradient steps/s they allow at 100 % of that peak; and the CPU seconds one env step costs in an
+   the gradient steps/s they allow at 100 % of that peak; the CPU time of the step's convolutions alone
+   (torch's profiler: ``learner_convolution_ms_per_step``, and the steps/s left if nothing else took
+   time); and the CPU seconds one env step costs in an
    actor and one gradient step in the learner, hence the cores that 200 env steps/s and 150 gradient
    steps/s together need (``cores_needed_for_e2e_targets``; this machine has ``cpus``).
 
@@ -95,6 +97,7 @@ def learner_rate(cfg, repeats: int = 7, inner: int = 20) -> dict:
     from torch.utils.flop_counter import FlopCounterMode
     with FlopCounterMode(display=False) as flops:
         learner.update(0.5)
+    conv_s = convolution_cpu_s(lambda: learner.update(0.5), calls=inner)
     peak = sgemm_peak_flops()
     return {"learner_batch_size": cfg.train.batch_size,
             "learner_parameters": sum(p.numel() for p in learner.q_net.parameters()),
@@ -102,7 +105,28 @@ def learner_rate(cfg, repeats: int = 7, inner: int = 20) -> dict:
             "learner_target_met": 1.0 / t.cpu_s >= 300,
             "learner_mflop_per_step": flops.get_total_flops() / 1e6, "sgemm_peak_gflop_s": peak / 1e9,
             "learner_steps_per_s_at_sgemm_peak": peak / flops.get_total_flops(),
-            "learner_fraction_of_peak": flops.get_total_flops() / t.cpu_s / peak}
+            "learner_fraction_of_peak": flops.get_total_flops() / t.cpu_s / peak,
+            "learner_convolution_ms_per_step": conv_s * 1e3,
+            "learner_convolution_gflop_s": _convolution_flops(flops) / conv_s / 1e9,
+            "learner_steps_per_s_if_only_convolutions": 1.0 / conv_s}
+
+
+def _convolution_flops(counter) -> float:
+    """The floating-point operations of one step's convolutions (forward and backward) in a FlopCounterMode."""
+    return float(sum(n for op, n in counter.get_flop_counts()["Global"].items() if "convolution" in str(op)))
+
+
+def convolution_cpu_s(fn, calls: int) -> float:
+    """CPU seconds per call of ``fn`` spent in convolution kernels (forward and backward), from torch's
+    profiler: the self time of every op named like ``*convolution*`` over ``calls`` calls. With it gone
+    the rest of a step would still be left, so 1 / this is an upper bound on the steps/s of the network as
+    this torch build convolves it."""
+    fn()
+    with torch.profiler.profile(activities=[torch.profiler.ProfilerActivity.CPU]) as prof:
+        for _ in range(calls):
+            fn()
+    conv_us = sum(e.self_cpu_time_total for e in prof.key_averages() if "convolution" in e.key)
+    return conv_us / 1e6 / calls
 
 
 def sgemm_peak_flops(n: int = 512, repeats: int = 5) -> float:
