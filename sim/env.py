@@ -12,8 +12,9 @@ the reward and the observation at the new position come from the episode's
   ``scene.seed`` (``env.new_scene_per_episode``); the world is rebuilt only when the scene changes.
   ``scene_pool_size`` > 0 (what Ape-X actors use) draws each episode's scene from a pool of built ones
   instead, refreshed every ``scene_pool_refresh_episodes`` episodes (:mod:`sim.scene_pool`). The
-  vehicle starts at a free point ``mdp.altitude_m`` above the ground (or at ``env.spawn_ned_m``); that
-  start is the origin o. A first scan there makes O_0 (it earns no reward).
+  vehicle starts at a free point ``mdp.altitude_m`` above the ground (or at ``env.spawn_ned_m``, or at an
+  altitude drawn from ``env.spawn_altitude_range_m``); that start is the origin o. A first scan there makes
+  O_0 (it earns no reward).
 * A move that would leave ``[mdp.min_altitude_m, mdp.max_altitude_m]`` (above the ground, down = 0) is
   clipped to the limit. A collision ends the episode (terminated) with reward C_col and no scan;
   ``mdp.max_steps`` steps truncate it.
@@ -291,8 +292,13 @@ class LidarMappingEnv(gym.Env):
             except SceneError as e:
                 raise SpawnError(f"env.spawn_ned_m: {e} (scene {self._scene.name!r})") from None
             return p
-        alt = cfg.mdp.altitude_m
-        return np.asarray(self._world.sample_spawn(self.np_random, r, altitude_m=(alt, alt)), np.float64)
+        alts = (cfg.mdp.altitude_m, cfg.mdp.altitude_m)
+        if cfg.env.spawn_altitude_range_m is not None:
+            alts = tuple(float(a) for a in cfg.env.spawn_altitude_range_m)
+            if not cfg.mdp.min_altitude_m <= alts[0] <= alts[1] <= cfg.mdp.max_altitude_m:
+                raise SpawnError(f"env.spawn_altitude_range_m {alts}: want low ≤ high within [mdp.min_altitude_m, "
+                                 f"mdp.max_altitude_m] = [{cfg.mdp.min_altitude_m}, {cfg.mdp.max_altitude_m}]")
+        return np.asarray(self._world.sample_spawn(self.np_random, r, altitude_m=alts), np.float64)
 
     def _scan(self) -> np.ndarray:
         """One full scan hovering at the vehicle's pose; insert it; returns V_t (K, 3)."""

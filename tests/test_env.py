@@ -161,6 +161,18 @@ def test_altitude_limits_clip_the_move():
     assert -env.vehicle.position_ned[2] == pytest.approx(22.0, abs=env.cfg.vehicle.arrive_tolerance_m)
 
 
+def test_spawn_altitude_range_draws_each_episodes_start_altitude_from_it():
+    env = make("env.spawn_altitude_range_m=[10, 50]", "mdp.max_steps=1")
+    ups = [-env.reset(seed=s)[1]["position_ned"][2] for s in range(12)]
+    assert all(10.0 <= u <= 50.0 for u in ups) and np.ptp(ups) > 10.0, ups
+    start = env.reset(seed=3)[1]["position_ned"]
+    assert np.array_equal(env.origin_ned, start)                                      # the start is o
+    assert {-make().reset(seed=s)[1]["position_ned"][2] for s in range(3)} == {make().cfg.mdp.altitude_m}
+    for bad in ("[50, 10]", "[1, 20]", "[20, 500]"):
+        with pytest.raises(SpawnError, match=r"env.spawn_altitude_range_m .*want low ≤ high"):
+            make(f"env.spawn_altitude_range_m={bad}").reset(seed=0)
+
+
 def test_coverage_matches_its_definition_brute_force():
     env = make()
     env.reset(seed=4)
