@@ -82,7 +82,7 @@ env:  # The in-process gymnasium env (training).
   settle_s: 0.0  # extra hover time after arriving, before the scan
   physics_hz: 10.0  # physics rate of the env's in-process flights (every step is still swept)
   spawn_ned_m: null  # fixed start (north, east, down); default: a random free point at mdp.altitude_m
-  spawn_altitude_range_m: null  # (low, high): start each episode at an altitude drawn uniformly from this range instead of mdp.altitude_m (a training setting: the Q-network then also learns the value of states above and below the mission altitude; evaluation and flights start at mdp.altitude_m)
+  spawn_altitude_range_m: null  # (low, high): each episode starts at an altitude above the ground drawn uniformly from this range instead of mdp.altitude_m (null: at mdp.altitude_m). Meant for training, so that the Q-network also sees states above and below the mission altitude; `aerolidar sim` and flights do not read it
   coverage_spacing_m: 1.0  # spacing of the ground-truth surface samples of the coverage metric
   coverage_cell_m: 1.0  # a surface sample is covered once a map point lies in its cubic cell of this edge
   raycast_threads: 1  # Embree threads per env (0 = all cores); 1 lets vector envs scale by processes

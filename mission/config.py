@@ -242,9 +242,9 @@ class EnvConfig:
     )
     spawn_altitude_range_m: Optional[tuple[float, float]] = spec(
         None,
-        "(low, high): start each episode at an altitude drawn uniformly from this range instead of mdp.altitude_m "
-        "(a training setting: the Q-network then also learns the value of states above and below the mission "
-        "altitude; evaluation and flights start at mdp.altitude_m)",
+        "(low, high): each episode starts at an altitude above the ground drawn uniformly from this range instead "
+        "of mdp.altitude_m (null: at mdp.altitude_m). Meant for training, so that the Q-network also sees states "
+        "above and below the mission altitude; `aerolidar sim` and flights do not read it",
     )
     coverage_spacing_m: float = spec(1.0, "spacing of the ground-truth surface samples of the coverage metric", gt=0)
     coverage_cell_m: float = spec(
