@@ -57,6 +57,7 @@ def main(argv: list[str] | None = None, prog: str = "aerolidar evaluate") -> int
                         help="two run folders trained with reward.xi = 1 and the scaled reward (Figs. 6-7)")
     parser.add_argument("--out", default=None, help="output folder (default logs/<time>-evaluate)")
     parser.add_argument("--no-figures", action="store_true", help="only the table")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar of the in-process episodes")
     return run_cli(parser, argv, _run)
 
 
@@ -131,7 +132,7 @@ def _run(args, cfg) -> int:
     results: dict[str, list] = {}
     try:
         for label, pol in ({} if args.mavlink_only else policies).items():
-            results[label] = [ev.run_episode(env, pol, s, mission_steps=t_steps) for s in seeds]
+            results[label] = _episodes(env, pol, label, seeds, t_steps, progress=not args.no_progress)
             s = ev.summarize({label: results[label]})[label]
             print(f"{label}: reward {s['reward'][0]:.3f}, coverage {s['coverage'][0]:.3f} at T, "
                   f"{s['coverage_3t'][0]:.3f} at {args.long}T, collisions {s['collision'][0]:.2f}", flush=True)
@@ -165,6 +166,28 @@ def _run(args, cfg) -> int:
         env.close()
     print(f"wrote {out}")
     return 0
+
+
+def _episodes(env, pol, label: str, seeds: list[int], t_steps: int, progress: bool) -> list:
+    """One policy's in-process episodes, one per seed; with ``progress`` a bar on stderr (episodes done, the
+    mean coverage at T and at the episode's end so far), as training has one."""
+    from policy import evaluate as ev
+    bar = None
+    if progress:
+        from tqdm import tqdm
+        bar = tqdm(total=len(seeds), desc=label, unit="episode", dynamic_ncols=True)
+    done = []
+    try:
+        for s in seeds:
+            done.append(ev.run_episode(env, pol, s, mission_steps=t_steps))
+            if bar is not None:
+                bar.set_postfix(coverage=f"{sum(e.coverage for e in done) / len(done):.3f}",
+                                coverage_end=f"{sum(e.coverage_3t for e in done) / len(done):.3f}", refresh=False)
+                bar.update(1)
+    finally:
+        if bar is not None:
+            bar.close()
+    return done
 
 
 def _combine(args, cfg) -> int:

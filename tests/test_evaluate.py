@@ -88,7 +88,7 @@ def test_run_episode_metrics_match_stepping_the_env_by_hand(tiny):
     env.close()
 
 
-def test_evaluate_cli_writes_table_json_and_figures(tiny, tmp_path):
+def test_evaluate_cli_writes_table_json_and_figures(tiny, tmp_path, capsys):
     import matplotlib.image
     from policy.cli_train import main as train_main
     from policy.cli_evaluate import main
@@ -102,6 +102,9 @@ def test_evaluate_cli_writes_table_json_and_figures(tiny, tmp_path):
                  "--scaling-runs", str(tmp_path / "run"), str(tmp_path / "run"), "--out", str(out)]) == 0
     summary = json.loads((out / "summary.json").read_text())
     assert set(summary["policies"]) == {"random", "greedy", "frontier", "nbv", "tiny"}
+    bars = capsys.readouterr().err                    # a progress bar per policy, finished, with its coverage so far
+    for p in summary["policies"]:
+        assert f"{p}: 100%" in bars and f"coverage={summary['policies'][p]['coverage']['mean']:.3f}" in bars
     assert summary["horizon_steps"] == 3 * summary["mission_steps"] == 3 * cfg.mdp.max_steps
     assert summary["seeds"] == [cfg.train.eval_seed_start]
     table = (out / "table.md").read_text()
