@@ -132,7 +132,7 @@ def _run(args, cfg) -> int:
     results: dict[str, list] = {}
     try:
         for label, pol in ({} if args.mavlink_only else policies).items():
-            results[label] = _episodes(env, pol, label, seeds, t_steps, progress=not args.no_progress)
+            results[label] = _episodes(env, pol, label, seeds, t_steps, args.long, progress=not args.no_progress)
             s = ev.summarize({label: results[label]})[label]
             print(f"{label}: reward {s['reward'][0]:.3f}, coverage {s['coverage'][0]:.3f} at T, "
                   f"{s['coverage_3t'][0]:.3f} at {args.long}T, collisions {s['collision'][0]:.2f}", flush=True)
@@ -168,9 +168,9 @@ def _run(args, cfg) -> int:
     return 0
 
 
-def _episodes(env, pol, label: str, seeds: list[int], t_steps: int, progress: bool) -> list:
+def _episodes(env, pol, label: str, seeds: list[int], t_steps: int, long: int, progress: bool) -> list:
     """One policy's in-process episodes, one per seed; with ``progress`` a bar on stderr (episodes done, the
-    mean coverage at T and at the episode's end so far), as training has one."""
+    mean coverage at T and at ``long``·T so far, the table's two coverage columns), as training has one."""
     from policy import evaluate as ev
     bar = None
     if progress:
@@ -182,7 +182,8 @@ def _episodes(env, pol, label: str, seeds: list[int], t_steps: int, progress: bo
             done.append(ev.run_episode(env, pol, s, mission_steps=t_steps))
             if bar is not None:
                 bar.set_postfix(coverage=f"{sum(e.coverage for e in done) / len(done):.3f}",
-                                coverage_end=f"{sum(e.coverage_3t for e in done) / len(done):.3f}", refresh=False)
+                                **{f"coverage_{long}T": f"{sum(e.coverage_3t for e in done) / len(done):.3f}"},
+                                refresh=False)
                 bar.update(1)
     finally:
         if bar is not None:

@@ -104,7 +104,9 @@ def test_evaluate_cli_writes_table_json_and_figures(tiny, tmp_path, capsys):
     assert set(summary["policies"]) == {"random", "greedy", "frontier", "nbv", "tiny"}
     bars = capsys.readouterr().err                    # a progress bar per policy, finished, with its coverage so far
     for p in summary["policies"]:
-        assert f"{p}: 100%" in bars and f"coverage={summary['policies'][p]['coverage']['mean']:.3f}" in bars
+        m = summary["policies"][p]
+        assert f"{p}: 100%" in bars and f"coverage={m['coverage']['mean']:.3f}" in bars
+        assert f"coverage_3T={m['coverage_3t']['mean']:.3f}" in bars
     assert summary["horizon_steps"] == 3 * summary["mission_steps"] == 3 * cfg.mdp.max_steps
     assert summary["seeds"] == [cfg.train.eval_seed_start]
     table = (out / "table.md").read_text()
