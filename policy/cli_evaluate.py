@@ -41,7 +41,7 @@ def main(argv: list[str] | None = None, prog: str = "aerolidar evaluate") -> int
     parser.add_argument("--episodes", type=int, default=None,
                         help="held-out episodes per policy (default train.eval_episodes)")
     parser.add_argument("--long", type=int, default=3, metavar="K",
-                        help="fly each episode on to K x T steps for the coverage at KT (1 = T only; default 3)")
+                        help="fly each episode on to K x T steps for the coverage at KT (default 3; 1 = T only)")
     parser.add_argument("--mavlink", action="store_true",
                         help="also fly the episodes through `aerolidar sim` + the controller (safety layer on)")
     parser.add_argument("--mavlink-only", action="store_true", help="only the MAVLink flights (no in-process episodes)")

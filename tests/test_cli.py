@@ -1,4 +1,5 @@
 """The aerolidar dispatcher: help for every command, clean config errors, import boundaries."""
+import re
 import subprocess
 import sys
 
@@ -31,6 +32,8 @@ def test_every_command_has_help(name):
     if built:
         assert r.returncode == 0, r.stderr
         assert "usage:" in r.stdout
+        said_twice = re.findall(r"default[^()]*\) \(default: [^()]*\)", " ".join(r.stdout.split()))
+        assert not said_twice, f"an option's help states its default twice: {said_twice}"
     else:  # a command of a later issue says so, and fails
         assert r.returncode == 2
 

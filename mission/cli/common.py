@@ -38,10 +38,11 @@ class CommandError(RuntimeError):
 
 
 class _HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
-    """Shows an option's default, except where there is none worth showing (None, [], False)."""
+    """Shows an option's default, except where there is none worth showing (None, [], False) or the help
+    already says it ("(default ...")."""
 
     def _get_help_string(self, action: argparse.Action) -> str:
-        if action.default in (None, [], False) or action.default is argparse.SUPPRESS:
+        if action.default in (None, [], False) or action.default is argparse.SUPPRESS or "(default" in (action.help or ""):
             return action.help or ""
         return super()._get_help_string(action)
 
