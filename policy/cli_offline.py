@@ -15,10 +15,11 @@ def main(argv: list[str] | None = None, prog: str = "aerolidar train-offline") -
     parser = command_parser(prog, "Train a policy from logged flights (DQN or CQL).")
     parser.add_argument("--dataset", action="append", required=True, metavar="DIR|ID",
                         help="a fly run folder, a folder of run folders, a Minari folder or id (repeatable: merged)")
-    parser.add_argument("--algo", choices=("dqn", "cql"), default=None, help="default: train.offline_algo")
+    parser.add_argument("--algo", choices=("dqn", "cql"), default=None,
+                        help="the offline algorithm (default: train.offline_algo)")
     parser.add_argument("--steps", type=int, default=None, help="gradient steps (default: train.offline_gradient_steps)")
     parser.add_argument("--out", default=None, help="run folder (default logs/<time>-offline-<algo>)")
-    parser.add_argument("--no-progress", action="store_true")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     return run_cli(parser, argv, _run)
 
 

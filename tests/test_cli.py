@@ -38,6 +38,13 @@ def test_every_command_has_help(name):
         assert r.returncode == 2
 
 
+def test_config_help_names_every_preset_in_configs():
+    from mission.config import CONFIG_DIR
+    text = " ".join(run("train", "--help").stdout.split())
+    presets = sorted(f.stem for f in CONFIG_DIR.glob("*.yaml") if f.stem != "default")
+    assert "explorer" in presets and f"preset name ({', '.join(presets)})" in text
+
+
 def test_bench_lists_benchmarks_and_perception_has_help():
     r = run("bench", "--help")
     assert r.returncode == 0 and "perception" in r.stdout

@@ -16,7 +16,7 @@ import pathlib
 import sys
 from typing import Callable
 
-from mission.config import Config, ConfigError, load_config
+from mission.config import CONFIG_DIR, Config, ConfigError, load_config
 
 def _logs_dir() -> pathlib.Path:
     """``$AEROLIDAR_LOGS``, else the checkout's ``logs/``, else ``./logs`` (an installed copy)."""
@@ -58,8 +58,9 @@ def command_parser(prog: str, description: str, *, config: bool = True) -> argpa
     """An argparse parser with ``--config`` and repeatable ``--set KEY=VALUE``."""
     parser = _OneLineParser(prog=prog, description=description, formatter_class=_HelpFormatter)
     if config:
+        presets = ", ".join(sorted(f.stem for f in CONFIG_DIR.glob("*.yaml") if f.stem != "default"))
         parser.add_argument("--config", metavar="YAML", default=None,
-                            help="config file or preset name (paper, strong, companion); "
+                            help=f"config file or preset name ({presets or 'none installed'}); "
                                  "without it: configs/default.yaml")
         parser.add_argument("--set", metavar="KEY=VALUE", action="append", default=[], dest="overrides",
                             help="override one setting, e.g. --set lidar.model=vlp32c (repeatable)")
