@@ -34,7 +34,8 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
     parser = command_parser(prog, "Start the simulator, fly the bundled policy against it, print the run folder.")
     parser.add_argument("--steps", type=int, default=30, help="MDP steps to fly")
     parser.add_argument("--speedup", default="4", help="simulator clock / wall clock ('max' as fast as it goes)")
-    parser.add_argument("--personality", choices=("px4", "ardupilot"), default="px4")
+    parser.add_argument("--personality", choices=("px4", "ardupilot"), default="px4",
+                        help="autopilot the simulator behaves like")
     parser.add_argument("--instance", type=int, default=0, help="simulator instance: every port + i")
     parser.add_argument("--policy", default=None, help="policy to fly (default: the bundled one, else greedy)")
     parser.add_argument("--seed", type=int, default=None, help="scene seed (default: scene.seed)")

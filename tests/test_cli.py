@@ -45,6 +45,12 @@ def test_config_help_names_every_preset_in_configs():
     assert "explorer" in presets and f"preset name ({', '.join(presets)})" in text
 
 
+def test_help_shows_a_default_of_zero_and_hides_a_flags_false():
+    text = " ".join(run("demo", "--help").stdout.split())
+    assert "every port + i (default: 0)" in text          # 0 == False: once hidden with the flags
+    assert "(default: False)" not in text
+
+
 def test_bench_lists_benchmarks_and_perception_has_help():
     r = run("bench", "--help")
     assert r.returncode == 0 and "perception" in r.stdout

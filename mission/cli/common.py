@@ -38,11 +38,12 @@ class CommandError(RuntimeError):
 
 
 class _HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
-    """Shows an option's default, except where there is none worth showing (None, [], False) or the help
-    already says it ("(default ...")."""
+    """Shows an option's default, except where there is none worth showing (None, [], a flag's False) or the
+    help already says it ("(default ..."). A default of 0 is shown (``0 == False``, so not by ``in``)."""
 
     def _get_help_string(self, action: argparse.Action) -> str:
-        if action.default in (None, [], False) or action.default is argparse.SUPPRESS or "(default" in (action.help or ""):
+        d = action.default
+        if d is None or d is False or d == [] or d is argparse.SUPPRESS or "(default" in (action.help or ""):
             return action.help or ""
         return super()._get_help_string(action)
 

@@ -31,7 +31,9 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
                         help="pymavlink address of the autopilot (udpin:HOST:PORT, udpout:…, tcp:HOST:PORT, /dev/ttyX)")
     parser.add_argument("--lidar", default="udp:0.0.0.0:2368", help="UDP address the Velodyne packets arrive on")
     parser.add_argument("--policy", default="greedy",
-                        help="'random' (the paper's random walk), 'greedy', or an exported NAME.ts (+ NAME.json)")
+                        help="'random' (the paper's random walk), 'greedy', 'nbv' (next-best-view), or an exported "
+                             "policy: NAME.onnx or NAME.ts with NAME.json beside it, or NAME "
+                             "(ONNX where onnxruntime is installed)")
     parser.add_argument("--steps", type=int, default=None, help="MDP steps T (default: mdp.max_steps)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the random-walk policy")
     parser.add_argument("--target-system", type=int, default=None, metavar="N",

@@ -377,7 +377,7 @@ def _torchscript_module(path: pathlib.Path, threads: int | None):
 
 
 def load_policy(spec: str, cfg: Config, seed: int | None = 0, torch_threads: int | None = 1) -> Policy:
-    """``"random"``, ``"greedy"`` or an exported network → a :class:`Policy`.
+    """``"random"``, ``"greedy"``, ``"nbv"`` or an exported network → a :class:`Policy`.
 
     A network is ``NAME.onnx`` (onnxruntime), ``NAME.ts`` (torch), or ``NAME`` / ``NAME.json``: the ONNX
     model when onnxruntime is importable, else the TorchScript one when torch is; ``NAME.json`` must be
