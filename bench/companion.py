@@ -214,7 +214,8 @@ def venv_policy(venv: pathlib.Path) -> pathlib.Path:
 
 
 def main(argv: list[str] | None = None, prog: str | None = None) -> int:
-    ap = argparse.ArgumentParser(prog=prog, description=__doc__.split("\n\n")[0])
+    from mission.cli.common import command_parser
+    ap = command_parser(prog, __doc__.split("\n\n")[0], config=False)
     ap.add_argument("--work", default=None, help="folder for the venv (default: a temporary one)")
     ap.add_argument("--decisions", type=int, default=2000, help="timed decisions per runtime")
     ap.add_argument("--json", default=None, help="also write the figures here")

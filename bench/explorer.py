@@ -15,7 +15,6 @@ Prints p50/p99 per phase in ms, the exported files' size, and whether the issue'
 """
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import pathlib
@@ -23,6 +22,8 @@ import sys
 import time
 
 import numpy as np
+
+from mission.cli.common import command_parser
 
 TARGET_P99_MS, TARGET_FILE_BYTES = 2.0, 2 * 2 ** 20
 ROOT = pathlib.Path(__file__).resolve().parent.parent
@@ -76,16 +77,16 @@ def bench(config: str, policy: str, runtime: str, steps: int, seed: int, overrid
 
 
 def main(argv: list[str] | None = None, prog: str = "aerolidar bench explorer") -> int:
-    ap = argparse.ArgumentParser(prog=prog, description=__doc__.splitlines()[0])
-    ap.add_argument("--config", default=str(ROOT / "configs" / "explorer.yaml"))
+    ap = command_parser(prog, __doc__.splitlines()[0], config=False)
+    ap.add_argument("--config", default=str(ROOT / "configs" / "explorer.yaml"), help="config file or preset name")
     ap.add_argument("--set", metavar="KEY=VALUE", action="append", default=[], dest="overrides",
                     help="override one config value (repeatable), e.g. --set explorer.view_gain=true")
     ap.add_argument("--policy", default=str(ROOT / "policy" / "pretrained" / "default"),
                     help="exported policy stem (NAME.onnx / NAME.ts with NAME.json)")
-    ap.add_argument("--runtime", choices=("onnx", "torchscript"), default="onnx")
+    ap.add_argument("--runtime", choices=("onnx", "torchscript"), default="onnx", help="runtime of the exported policy")
     ap.add_argument("--steps", type=int, default=100, help="decisions to time (one episode)")
     ap.add_argument("--seed", type=int, default=1000000, help="held-out reset seed of the episode")
-    ap.add_argument("--json", action="store_true")
+    ap.add_argument("--json", action="store_true", help="print one JSON object")
     args = ap.parse_args(argv)
     from mission.decision.runtimes import PolicyLoadError
     try:

@@ -268,8 +268,9 @@ def _run(args: argparse.Namespace, cfg) -> int:
 
 def main(argv: list[str] | None = None, prog: str = "aerolidar bench fly") -> int:
     parser = command_parser(prog, "Fidelity (MAVLink flight vs in-process env) and scan-to-setpoint latency.")
-    parser.add_argument("--episodes", type=int, default=2)
-    parser.add_argument("--steps", type=int, default=8)
+    parser.add_argument("--episodes", type=int, default=2,
+                        help="fidelity episodes: scene seeds flown in the env and over MAVLink")
+    parser.add_argument("--steps", type=int, default=8, help="actions per fidelity episode")
     parser.add_argument("--seed", type=int, default=0, help="scene seed of the first episode")
     parser.add_argument("--latency-steps", type=int, default=100,
                         help="steps of the extra latency flight (0: none, the episodes' samples are the figure)")
@@ -285,7 +286,7 @@ def main(argv: list[str] | None = None, prog: str = "aerolidar bench fly") -> in
     parser.add_argument("--quick", action="store_true", help="1 episode of 4 steps and a 10-step latency flight")
     parser.add_argument("--view", action="store_true",
                         help="fly the latency flight again with the live Rerun view on (an .rrd) and compare the latency")
-    parser.add_argument("--instance", type=int, default=77)
+    parser.add_argument("--instance", type=int, default=77, help="simulator instance: every port + i")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     return run_cli(parser, argv, _run)
 

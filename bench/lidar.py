@@ -13,12 +13,12 @@ Medians over ``--repeats`` wall-clock runs in this one process (:func:`bench.tim
 """
 from __future__ import annotations
 
-import argparse
 import json
 
 import numpy as np
 
 from bench.timing import median_time
+from mission.cli.common import command_parser
 from mission.config import LidarConfig
 
 SCAN_CASES = {"paper-like": LidarConfig(model="vlp16", azimuth_resolution_deg=0.576),
@@ -91,7 +91,7 @@ def measure(repeats: int = 20) -> dict:
 
 
 def main(argv: list[str] | None = None, prog: str = "aerolidar bench lidar") -> int:
-    parser = argparse.ArgumentParser(prog=prog, description=__doc__.splitlines()[0])
+    parser = command_parser(prog, __doc__.splitlines()[0], config=False)
     parser.add_argument("--repeats", type=int, default=20, help="timed runs per figure (median)")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     args = parser.parse_args(argv)

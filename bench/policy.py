@@ -7,7 +7,6 @@ env steps/s of the gymnasium env with random actions.
 """
 from __future__ import annotations
 
-import argparse
 import copy
 import json
 import time
@@ -16,6 +15,7 @@ import numpy as np
 import torch
 
 from bench.timing import median_time
+from mission.cli.common import command_parser
 from mission.config import load_config
 
 
@@ -75,10 +75,10 @@ def bench(config: str | None, env_steps: int = 200) -> dict:
 
 
 def main(argv: list[str] | None = None, prog: str = "aerolidar bench policy") -> int:
-    ap = argparse.ArgumentParser(prog=prog, description=__doc__.splitlines()[0])
-    ap.add_argument("--config", default=None)
+    ap = command_parser(prog, __doc__.splitlines()[0], config=False)
+    ap.add_argument("--config", default=None, help="config file or preset name (default: configs/default.yaml)")
     ap.add_argument("--env-steps", type=int, default=200, help="env steps to time (0 = skip the env)")
-    ap.add_argument("--json", action="store_true")
+    ap.add_argument("--json", action="store_true", help="print one JSON object")
     args = ap.parse_args(argv)
     r = bench(args.config, args.env_steps)
     if args.json:

@@ -8,12 +8,12 @@ VLP-16-like fan (16 channels, ±15°, 0.2°) from a free point 30 m above the st
 """
 from __future__ import annotations
 
-import argparse
 import json
 
 import numpy as np
 
 from bench.timing import median_time
+from mission.cli.common import command_parser
 
 
 def vlp16_directions(azimuth_step_deg: float = 0.2) -> np.ndarray:
@@ -77,9 +77,9 @@ def measure(n_buildings: int = 200, repeats: int = 5, seed: int = 0) -> dict:
 
 
 def main(argv: list[str] | None = None, prog: str = "aerolidar bench scenes") -> int:
-    parser = argparse.ArgumentParser(prog=prog, description=__doc__.splitlines()[0])
+    parser = command_parser(prog, __doc__.splitlines()[0], config=False)
     parser.add_argument("--buildings", type=int, default=200, help="about this many buildings (0: default scene)")
-    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--repeats", type=int, default=5, help="timed builds per figure (median)")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     args = parser.parse_args(argv)
     fig = measure(args.buildings, args.repeats)

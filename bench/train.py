@@ -25,7 +25,6 @@ the figures: read them with it.
 """
 from __future__ import annotations
 
-import argparse
 import csv
 import json
 import os
@@ -38,6 +37,7 @@ import numpy as np
 import torch
 
 from bench.timing import median_time
+from mission.cli.common import command_parser
 from mission.config import load_config
 
 
@@ -190,12 +190,12 @@ def bench(config: str | None, steps: int, overhead_batches: int, skip_e2e: bool)
 def main(argv: list[str] | None = None, prog: str = "aerolidar bench train") -> int:
     from policy.apex import ray_environment
     ray_environment("")                              # local Rays only: 127.0.0.1, no usage statistics
-    ap = argparse.ArgumentParser(prog=prog, description=__doc__.splitlines()[0])
+    ap = command_parser(prog, __doc__.splitlines()[0], config=False)
     ap.add_argument("--config", default=None, help="config (default: the strong preset)")
     ap.add_argument("--steps", type=int, default=1500, help="env steps of each end-to-end run (3 runs)")
     ap.add_argument("--overhead-batches", type=int, default=11, help="50-step batches timed per side of the overhead")
     ap.add_argument("--no-e2e", action="store_true", help="skip the three end-to-end trainings")
-    ap.add_argument("--json", action="store_true")
+    ap.add_argument("--json", action="store_true", help="print one JSON object")
     args = ap.parse_args(argv)
     if args.steps < 200:
         print(f"{prog}: --steps must be >= 200, got {args.steps}")

@@ -58,6 +58,14 @@ def test_bench_lists_benchmarks_and_perception_has_help():
     assert r.returncode == 0 and "usage:" in r.stdout
 
 
+@pytest.mark.parametrize("name", sorted(aerolidar.BENCHES))
+def test_every_benchmark_has_help_and_one_line_errors(name):
+    r = run("bench", name, "--help")
+    assert r.returncode == 0 and "usage:" in r.stdout, r.stderr
+    r = run("bench", name, "--no-such-option")
+    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1 and "--help" in r.stderr, r.stderr
+
+
 def test_config_error_exits_2_without_traceback(tmp_path):
     bad = tmp_path / "bad.yaml"
     bad.write_text("perception:\n  delta_ob_m: -1\n")
