@@ -661,14 +661,29 @@ def load_config(path: str | pathlib.Path | None = None, overrides: list[str] | t
             data = {}
             for item in overrides:
                 _apply_override(data, item)
-            return build_config(data, source="<built-in defaults>")
+            try:
+                return build_config(data, source="<built-in defaults>")
+            except ConfigError as e:
+                raise _blamed_on_override(e, overrides) from None
     path = pathlib.Path(path)
     if not path.exists() and path.suffix == "" and (CONFIG_DIR / f"{path}.yaml").is_file():
         path = CONFIG_DIR / f"{path}.yaml"      # --config paper  ->  configs/paper.yaml
     data = _read_yaml(path, seen=())
     for item in overrides:
         _apply_override(data, item)
-    return build_config(data, source=str(path))
+    try:
+        return build_config(data, source=str(path))
+    except ConfigError as e:
+        raise _blamed_on_override(e, overrides) from None
+
+
+def _blamed_on_override(e: ConfigError, overrides) -> ConfigError:
+    """``e`` with the ``--set`` that gave its key's value as its source (the file only held the default)."""
+    for item in reversed(list(overrides)):
+        key = item.partition("=")[0].strip()
+        if key and (e.key == key or e.key.startswith(key + ".")):
+            return ConfigError(f"--set {item}", e.key, e.message)
+    return e
 
 
 def build_config(data: dict, source: str = "<dict>") -> Config:

@@ -88,7 +88,15 @@ def test_missing_file_and_bad_override(tmp_path):
         load_config(overrides=["perception.n_rows"])
     with pytest.raises(ConfigError) as err:
         load_config(overrides=["perception.n_rows=0"])
-    assert err.value.source == str(CONFIG_DIR / "default.yaml") and err.value.key == "perception.n_rows"
+    assert err.value.source == "--set perception.n_rows=0" and err.value.key == "perception.n_rows"
+    with pytest.raises(ConfigError) as err:            # a section set whole: the error names that --set
+        load_config(overrides=["mdp={max_steps: -3}"])
+    assert err.value.source == "--set mdp={max_steps: -3}" and err.value.key == "mdp.max_steps"
+    bad = tmp_path / "bad.yaml"                        # the file's own bad value stays the file's
+    bad.write_text("mdp: {max_steps: -3}\n")
+    with pytest.raises(ConfigError) as err:
+        load_config(bad, overrides=["mdp.c_step_m=4"])
+    assert err.value.source == str(bad) and err.value.key == "mdp.max_steps"
 
 
 def test_circular_base(tmp_path):
