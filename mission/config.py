@@ -678,7 +678,8 @@ def load_config(path: str | pathlib.Path | None = None, overrides: list[str] | t
 
 
 def _blamed_on_override(e: ConfigError, overrides) -> ConfigError:
-    """``e`` with the ``--set`` that gave its key's value as its source (the file only held the default)."""
+    """``e`` with the last ``--set`` that gave its key (or a section above it) as its source; ``e`` itself where
+    no ``--set`` did (the value came from the file, or the check spans several keys)."""
     for item in reversed(list(overrides)):
         key = item.partition("=")[0].strip()
         if key and (e.key == key or e.key.startswith(key + ".")):
