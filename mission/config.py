@@ -655,24 +655,17 @@ def load_config(path: str | pathlib.Path | None = None, overrides: list[str] | t
     another file. Raises :class:`ConfigError` on a missing file, bad YAML, an unknown key, a wrong type
     or a value out of range.
     """
-    if path is None:
-        path = CONFIG_DIR / "default.yaml"
-        if not path.is_file():   # an installed (non-editable) copy: the same defaults, built in
-            data = {}
-            for item in overrides:
-                _apply_override(data, item)
-            try:
-                return build_config(data, source="<built-in defaults>")
-            except ConfigError as e:
-                raise _blamed_on_override(e, overrides) from None
-    path = pathlib.Path(path)
-    if not path.exists() and path.suffix == "" and (CONFIG_DIR / f"{path}.yaml").is_file():
-        path = CONFIG_DIR / f"{path}.yaml"      # --config paper  ->  configs/paper.yaml
-    data = _read_yaml(path, seen=())
+    if path is None and not (CONFIG_DIR / "default.yaml").is_file():
+        data, source = {}, "<built-in defaults>"     # an installed (non-editable) copy: the same defaults, built in
+    else:
+        path = pathlib.Path(CONFIG_DIR / "default.yaml" if path is None else path)
+        if not path.exists() and path.suffix == "" and (CONFIG_DIR / f"{path}.yaml").is_file():
+            path = CONFIG_DIR / f"{path}.yaml"      # --config paper  ->  configs/paper.yaml
+        data, source = _read_yaml(path, seen=()), str(path)
     for item in overrides:
         _apply_override(data, item)
     try:
-        return build_config(data, source=str(path))
+        return build_config(data, source=source)
     except ConfigError as e:
         raise _blamed_on_override(e, overrides) from None
 

@@ -167,7 +167,8 @@ def test_spawn_altitude_range_draws_each_episodes_start_altitude_from_it():
     assert all(10.0 <= u <= 50.0 for u in ups) and np.ptp(ups) > 10.0, ups
     start = env.reset(seed=3)[1]["position_ned"]
     assert np.array_equal(env.origin_ned, start)                                      # the start is o
-    assert {-make().reset(seed=s)[1]["position_ned"][2] for s in range(3)} == {make().cfg.mdp.altitude_m}
+    plain = make()
+    assert {-plain.reset(seed=s)[1]["position_ned"][2] for s in range(3)} == {plain.cfg.mdp.altitude_m}
     for bad in ("[50, 10]", "[1, 20]", "[20, 500]"):
         with pytest.raises(SpawnError, match=r"env.spawn_altitude_range_m .*want low ≤ high"):
             make(f"env.spawn_altitude_range_m={bad}").reset(seed=0)
