@@ -154,6 +154,8 @@ apex:  # Distributed training (``aerolidar train --workers N``): Ape-X (Horgan e
   checkpoint_replay: 10000  # most recent transitions saved in a distributed checkpoint (about 4 KB each at 32x16)
   scene_pool_size: 8  # built scenes each actor keeps; each episode draws one with a fresh spawn (0 = build a scene per episode)
   scene_pool_refresh_episodes: 10  # an actor replaces its oldest pooled scene by a freshly built one every this many episodes
+  demonstrator: ''  # a planner that flies some of the Ape-X actors' envs instead of the network; its flights enter the replay as any other, since DQN learns off-policy ('' = none)
+  demonstrator_envs: 1  # envs the demonstrator flies: the ladder's most exploratory rungs, rung 0 first
 
 autopilot:  # The simulator's MAVLink autopilot (``aerolidar sim``): personality, home, ports, failsafes.
   personality: px4  # which autopilot the simulator behaves like

@@ -411,6 +411,16 @@ class ApexConfig:
         "an actor replaces its oldest pooled scene by a freshly built one every this many episodes",
         ge=1,
     )
+    demonstrator: Literal["", "nbv", "greedy", "frontier"] = spec(
+        "",
+        "a planner that flies some of the Ape-X actors' envs instead of the network; its flights enter the "
+        "replay as any other, since DQN learns off-policy ('' = none)",
+    )
+    demonstrator_envs: int = spec(
+        1,
+        "envs the demonstrator flies: the ladder's most exploratory rungs, rung 0 first",
+        ge=0,
+    )
 
 
 @dataclass

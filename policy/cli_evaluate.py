@@ -26,7 +26,7 @@ from __future__ import annotations
 import json
 import pathlib
 
-from mission.cli.common import CommandError, command_parser, new_run_folder, run_cli
+from mission.cli.common import CommandError, command_parser, new_run_folder, run_cli, stop_on_sigterm
 
 BASELINES = ("random", "greedy", "frontier", "nbv")
 
@@ -99,6 +99,7 @@ def _run(args, cfg) -> int:
     from policy import evaluate as ev
     from policy.baselines import make_policy
 
+    stop_on_sigterm()                   # a kill stops the child simulator too (a MAVLink flight lands first)
     for flag, v in (("--episodes", args.episodes), ("--long", args.long), ("--mavlink-episodes", args.mavlink_episodes),
                     ("--mavlink-steps", args.mavlink_steps)):
         if v is not None and v < 1:

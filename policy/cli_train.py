@@ -14,7 +14,7 @@ from __future__ import annotations
 import json
 import pathlib
 
-from mission.cli.common import CommandError, command_parser, new_run_folder, run_cli
+from mission.cli.common import CommandError, command_parser, new_run_folder, run_cli, stop_on_sigterm
 from mission.config import load_config
 
 
@@ -34,18 +34,11 @@ def main(argv: list[str] | None = None, prog: str = "aerolidar train") -> int:
     return run_cli(parser, argv, _run)
 
 
-def _interrupt(signum, frame) -> None:
-    """SIGTERM (``kill``, ``timeout``, a scheduler ending the job) stops training as Ctrl-C does: Ape-X writes
-    its checkpoint and frees the cluster, the single-process loop keeps its last periodic checkpoint."""
-    raise KeyboardInterrupt
-
-
 def _run(args, cfg) -> int:
-    import signal
-
     from policy.checkpoint import CheckpointError
     from policy.dqn import train
-    signal.signal(signal.SIGTERM, _interrupt)
+    stop_on_sigterm()       # as Ctrl-C: Ape-X writes its checkpoint and frees the cluster, the single-process
+                            # loop keeps its last periodic checkpoint
     if args.steps is not None and args.steps < 1:
         raise CommandError("--steps must be ≥ 1", status=2)
     if args.resume:

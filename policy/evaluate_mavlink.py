@@ -25,6 +25,7 @@ is 0 in an evaluation config).
 from __future__ import annotations
 
 import csv
+import json
 import os
 import pathlib
 
@@ -37,6 +38,14 @@ from policy.evaluate import EpisodeStats, with_overrides
 def _read_csv(path: pathlib.Path) -> list[dict]:
     with open(path, newline="") as f:
         return list(csv.DictReader(f))
+
+
+def _status(folder: pathlib.Path) -> str:
+    """The run's ``summary.json`` status (``completed``, ``interrupted``, …; ``""`` without one)."""
+    try:
+        return str(json.loads((folder / "summary.json").read_text()).get("status", ""))
+    except (OSError, ValueError):
+        return ""
 
 
 def _map_points_ned(folder: pathlib.Path) -> np.ndarray:
@@ -118,6 +127,8 @@ def fly_episodes(policy_spec: str, cfg: Config, env, seeds: list[int], label: st
                                 prog="aerolidar evaluate: fly")
         if not (run / "steps.csv").is_file():
             raise RuntimeError(f"{label} seed {seed}: the flight left no steps.csv (exit status {code}, see {run})")
+        if _status(run) == "interrupted":          # Ctrl-C or SIGTERM reached the controller: it landed
+            raise KeyboardInterrupt                # stop here; a cut-short flight is not an episode
         e = score_flight(run, label, seed, base.coverage_tracker, spawn, float(fcfg.lidar.max_range_m), mission_steps)
         print(f"{label} (mavlink) seed {seed}: exit {code}, {e.steps} steps, coverage {e.coverage:.3f}, "
               f"reward {e.reward:.2f}, collision {e.collision}", flush=True)

@@ -10,7 +10,7 @@ import csv
 import pathlib
 
 EPISODE_FIELDS = ["step", "episode", "env", "seed", "return", "length", "new_points", "total_points",
-                  "coverage", "collision", "epsilon"]
+                  "coverage", "collision", "epsilon", "policy"]   # policy: "network", or the Ape-X demonstrator
 TRAIN_FIELDS = ["step", "gradient_steps", "loss", "q_mean", "td_abs", "env_steps_per_s", "gradient_steps_per_s",
                 "wall_s"]            # wall_s: seconds since training started (this session, single-process)
 STEP_FIELDS = ["step", "reward"]
@@ -60,17 +60,20 @@ class TrainLog:
             self.steps.write({"step": step, "reward": f"{float(reward):.6g}"}, flush=False)
 
     def episode(self, step: int, episode: int, env: int, ep: dict, info: dict, epsilon: float) -> None:
-        """A finished episode: ``ep`` holds seed, return, length, new_points; ``info`` the env's last info."""
+        """A finished episode: ``ep`` holds seed, return, length, new_points and, for a demonstrator's
+        episode, ``policy`` (its name; the recent returns are the network's only); ``info`` the env's last info."""
         row = {"step": step, "episode": episode, "env": env, "seed": ep["seed"],
                "return": f"{ep['return']:.6g}", "length": ep["length"], "new_points": ep["new_points"],
                "total_points": int(info.get("total_points", 0)),
                "coverage": f"{float(info.get('coverage', float('nan'))):.6g}",
-               "collision": int(bool(info.get("collision", False))), "epsilon": f"{epsilon:.4f}"}
+               "collision": int(bool(info.get("collision", False))), "epsilon": f"{epsilon:.4f}",
+               "policy": ep.get("policy", "network")}
         self.episodes.write(row)
         self.writer.add_scalar("episode/return", ep["return"], step)
         self.writer.add_scalar("episode/new_points", ep["new_points"], step)
         self.writer.add_scalar("episode/collision", row["collision"], step)
-        self.recent = (self.recent + [ep["return"]])[-RECENT_EPISODES:]
+        if row["policy"] == "network":
+            self.recent = (self.recent + [ep["return"]])[-RECENT_EPISODES:]
 
     def train_round(self, row: dict) -> None:
         """A row of train.csv (TRAIN_FIELDS); loss, q_mean and td_abs also go to TensorBoard."""

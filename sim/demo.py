@@ -16,7 +16,7 @@ import json
 import pathlib
 import time
 
-from mission.cli.common import CommandError, command_parser, new_run_folder, run_cli
+from mission.cli.common import CommandError, command_parser, new_run_folder, run_cli, stop_on_sigterm
 from sim.launcher import SimProcess, SimulatorError
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
@@ -74,6 +74,7 @@ def _check_ports(instance: int) -> None:
 def _run(args: argparse.Namespace, cfg) -> int:
     from mission.cli import fly as cli_fly
     from sim.cli_sim import _speedup
+    stop_on_sigterm()                   # a kill stops the child simulator too (the flight itself lands first)
     if args.steps < 1:
         raise CommandError(f"--steps must be ≥ 1, got {args.steps}", status=2)
     try:

@@ -87,9 +87,11 @@ def _greedy_returns(cfg, net, seeds, epsilon, rng):
 
 
 def test_local_run_with_two_actors_learns_the_tiny_config(tmp_path, tiny_config):
-    """`aerolidar train --workers 2` starts its own local Ray; both actors feed one learner, which learns."""
+    """`aerolidar train --workers 2` starts its own local Ray; both actors feed one learner, which learns. The
+    ladder's first rung is flown by the greedy planner (`apex.demonstrator`), logged as its episodes."""
     # 1,200 steps: with 400 an actor that Ray started late could finish no episode (seen once in CI)
-    cfg, run = _run_folder(tmp_path, tiny_config, "train.total_steps=1200", "reward.alpha=0.1")
+    cfg, run = _run_folder(tmp_path, tiny_config, "train.total_steps=1200", "reward.alpha=0.1",
+                           "apex.demonstrator=greedy", "apex.demonstrator_envs=1")
     r = subprocess.run([sys.executable, "-m", "aerolidar", "train", "--config", str(run / "config.yaml"),
                         "--workers", "2", "--out", str(run), "--no-progress"],
                        capture_output=True, text=True, timeout=150)
@@ -99,8 +101,11 @@ def test_local_run_with_two_actors_learns_the_tiny_config(tmp_path, tiny_config)
     assert summary["steps"] >= 1200 and summary["gradient_steps"] > 20 and summary["weights_published"] >= 1
     episodes = _rows(run / "episodes.csv")
     assert {e["env"] for e in episodes} >= {"0", "4"}                       # both actors contributed (4 envs each)
-    ladder = {f"{0.4 ** (1 + i):.4f}" for i in range(8)}                   # 2 × 4 envs: 0.4^1 … 0.4^8
-    assert {e["epsilon"] for e in episodes} <= ladder and "0.4000" in {e["epsilon"] for e in episodes}
+    ladder = {f"{0.4 ** (1 + i):.4f}" for i in range(1, 8)}                # 2 × 4 envs: 0.4^1 … 0.4^8, the first greedy's
+    network = [e for e in episodes if e["policy"] == "network"]
+    assert {e["epsilon"] for e in network} <= ladder and "0.1600" in {e["epsilon"] for e in network}
+    demos = [e for e in episodes if e["policy"] != "network"]
+    assert demos and {(e["policy"], e["env"], e["epsilon"]) for e in demos} == {("greedy", "0", "0.0000")}
     assert all(0 <= int(e["seed"]) < cfg.train.eval_seed_start for e in episodes)
     assert _rows(run / "train.csv") and any(p.name.startswith("events.out") for p in (run / "tb").iterdir())
     # trained: the greedy policy it wrote flies the tiny scenes better than random moves (same 12 seeds)

@@ -39,3 +39,38 @@ def test_an_actor_of_two_envs_steps_both_each_with_its_own_epsilon(tmp_path, tin
         assert [ep["length"] for ep in actor.episodes] == [5, 4]                # 9 steps since: 5 to env 0, 4 to env 1
     finally:
         actor.close()
+
+
+def test_the_demonstrator_flies_the_ladders_first_rungs():
+    """2 actors × 4 envs, 3 demonstrated envs: rungs 0, 1, 2 = actor 0's envs 0 and 1, actor 1's env 0."""
+    from policy.apex.actor import demonstrated
+    assert demonstrated(0, 4, 2, 3) == [True, True, False, False]
+    assert demonstrated(1, 4, 2, 3) == [True, False, False, False]
+    assert demonstrated(0, 4, 2, 0) == [False] * 4
+    assert demonstrated(1, 2, 2, 8) == [True, True]
+
+
+def test_a_demonstrated_env_flies_the_planner_and_its_flight_enters_the_batch(tmp_path, tiny_config):
+    """``apex.demonstrator=nbv``: the actor's env 0 is flown by next-best-view, exactly as NBV flies the same
+    seed alone (same return, same new points), and its transitions are in the batch beside the network's."""
+    from policy.baselines import make_policy
+    from policy.evaluate import run_episode
+    from sim.env import LidarMappingEnv
+    cfg = tiny_config(tmp_path, "apex.scene_pool_size=0", "apex.workers=1", "apex.demonstrator=nbv",
+                      "apex.demonstrator_envs=1")
+    T = cfg.mdp.max_steps
+    actor = Actor(cfg.to_dict(), 0, [0.0, 0.0], [5, 6])
+    try:
+        exp = actor.collect(2 * T)
+    finally:
+        actor.close()
+    assert sorted((ep["env"], ep["policy"]) for ep in exp.episodes) == [(0, "nbv"), (1, "network")]
+    assert len(exp.transitions) == 2 * T and np.isfinite(exp.priority).all()
+    demo = next(ep for ep in exp.episodes if ep["policy"] == "nbv")
+    env = LidarMappingEnv(cfg)
+    try:
+        alone = run_episode(env, make_policy("nbv", cfg), demo["seed"])
+    finally:
+        env.close()
+    assert demo["length"] == alone.steps == T
+    assert demo["return"] == pytest.approx(alone.reward, rel=1e-6) and demo["new_points"] == alone.new_points > 0

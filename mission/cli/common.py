@@ -13,7 +13,9 @@ import argparse
 import datetime as _dt
 import os
 import pathlib
+import signal
 import sys
+import threading
 from typing import Callable
 
 from mission.config import CONFIG_DIR, Config, ConfigError, load_config
@@ -66,6 +68,18 @@ def command_parser(prog: str, description: str, *, config: bool = True) -> argpa
         parser.add_argument("--set", metavar="KEY=VALUE", action="append", default=[], dest="overrides",
                             help="override one setting, e.g. --set lidar.model=vlp32c (repeatable)")
     return parser
+
+
+def _interrupt(signum, frame) -> None:
+    raise KeyboardInterrupt
+
+
+def stop_on_sigterm() -> None:
+    """From now on SIGTERM (``kill``, ``timeout``, a scheduler ending the job) stops this command as Ctrl-C
+    does, so its ``finally`` blocks and context managers run: a child simulator is stopped, a checkpoint
+    written. (Python's default ends the process at once, leaving children behind.) Main thread only."""
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGTERM, _interrupt)
 
 
 def run_cli(parser: argparse.ArgumentParser, argv: list[str] | None,

@@ -4,8 +4,16 @@
 transitions completed meanwhile (:class:`policy.replay.Transitions`, matrices float16) with their initial
 priorities |δ| = |R + γ^k max_a Q(s', a) − Q(s, a)| under the actor's own network, as Ape-X computes
 them (double DQN's argmax and the target network live on the learner; with one network the double target
-is the max), plus the episodes that ended. Plain Python: :mod:`policy.apex.remote` runs it as a Ray actor;
-the benchmark also runs it in-process to measure what distribution costs.
+is the max), plus the episodes that ended.
+
+With ``apex.demonstrator`` (a planner: ``nbv``, ``greedy``, ``frontier``), the ladder's first
+``apex.demonstrator_envs`` rungs are flown by that planner instead of the network. Their transitions are
+packed, prioritised and learned from as any other: DQN's target max_a Q(s', a) does not depend on who chose
+a, so a planner's flights show the learner states and returns its own ε-greedy flights would not reach
+(Hester et al., 2018, *Deep Q-learning from Demonstrations*, without the margin loss).
+
+Plain Python: :mod:`policy.apex.remote` runs it as a Ray actor; the benchmark also runs it in-process to
+measure what distribution costs.
 """
 from __future__ import annotations
 
@@ -16,6 +24,7 @@ import numpy as np
 import torch
 
 from mission.config import build_config
+from mission.decision.interface import DecisionContext
 from policy import networks
 from policy.dqn import random_allowed, shielded, shielded_argmax
 from policy.networks import QNetwork, spec_from_config
@@ -39,6 +48,13 @@ def actor_rungs(workers: int, envs_per_actor: int, epsilon: float = 0.4, alpha: 
         raise ValueError(f"an actor needs at least one env, got envs_per_actor={envs_per_actor}")
     ladder = epsilon_ladder(workers * envs_per_actor, epsilon, alpha)
     return [ladder[i::workers] for i in range(workers)]
+
+
+def demonstrated(actor: int, n_envs: int, workers: int, demonstrator_envs: int) -> list[bool]:
+    """Which of actor ``actor``'s ``n_envs`` envs the demonstrator flies: env j holds rung actor + j·workers
+    (:func:`actor_rungs`' deal), and rungs 0 … ``demonstrator_envs`` − 1, the most exploratory, are its."""
+    workers = max(int(workers), int(actor) + 1)
+    return [int(actor) + j * workers < int(demonstrator_envs) for j in range(int(n_envs))]
 
 
 @dataclass
@@ -103,6 +119,12 @@ class Actor:
                      for _ in self.epsilons]
         self.rng = np.random.default_rng(np.random.SeedSequence([int(s) for s in seed]))
         self.windows = [NStepAccumulator(tc.n_step, tc.gamma) for _ in self.epsilons]
+        self.planners = [None] * len(self.envs)                           # the demonstrator, per env it flies
+        if ax.demonstrator:
+            from policy.baselines import make_policy
+            flags = demonstrated(self.index, len(self.envs), ax.workers, ax.demonstrator_envs)
+            self.planners = [make_policy(ax.demonstrator, self.cfg, seed=None) if f else None for f in flags]
+        self.positions: list[np.ndarray] = [np.zeros(3) for _ in self.epsilons]   # NED, for the planners
         self.weights_version = -1
         self._turn = 0                                                   # the env whose step comes next
         self.obs: list[dict] = [{} for _ in self.epsilons]
@@ -125,9 +147,10 @@ class Actor:
         while taken < int(steps):
             active = [(self._turn + k) % n_envs for k in range(min(n_envs, int(steps) - taken))]
             self._turn = (self._turn + len(active)) % n_envs            # a short round goes on where it stopped
-            for j, a in zip(active, self._act([self.obs[j] for j in active], [self.epsilons[j] for j in active])):
+            for j, a in zip(active, self._act(active)):
                 taken += 1
                 next_obs, reward, terminated, truncated, info = self.envs[j].step(a)
+                self.positions[j] = np.asarray(info["position_ned"], np.float64)
                 done_items += self.windows[j].push(self.obs[j], a, float(reward), next_obs, terminated, truncated)
                 ep = self.episodes[j]
                 ep["return"] += float(reward)
@@ -165,14 +188,19 @@ class Actor:
         for env in self.envs:
             env.close()
 
-    def _act(self, observations: list[dict], epsilons: list[float]) -> list[int]:
-        """ε-greedy actions for these observations: one forward pass for those that act greedily (with the
-        move shield, both greedy and random actions are allowed moves)."""
-        explore = [self.rng.random() < e for e in epsilons]
+    def _act(self, envs: list[int]) -> list[int]:
+        """The actions of these envs: a demonstrator's move where one flies the env, else ε-greedy, with one
+        forward pass for those that act greedily (with the move shield, both greedy and random actions are
+        allowed moves)."""
+        observations = [self.obs[j] for j in envs]
+        explore = [self.planners[j] is None and self.rng.random() < self.epsilons[j] for j in envs]
         shield = "allowed" in observations[0]
         actions = [(random_allowed(self.rng, o["allowed"]) if shield else int(self.rng.integers(self.spec.n_actions)))
                    if x else -1 for o, x in zip(observations, explore)]
-        greedy = [i for i, x in enumerate(explore) if not x]
+        for i, j in enumerate(envs):
+            if self.planners[j] is not None:
+                actions[i] = int(self.planners[j].act(observations[i], self._context(j)))
+        greedy = [i for i, x in enumerate(explore) if not x and actions[i] < 0]
         if greedy:
             with torch.inference_mode():
                 q = self.net(*(torch.as_tensor(np.stack([observations[i][k] for i in greedy]), dtype=torch.float32)
@@ -181,9 +209,20 @@ class Actor:
                 actions[i] = int(a)
         return actions
 
+    def _context(self, j: int) -> DecisionContext:
+        """What a planner flying env ``j`` sees: the env's onboard map and the vehicle's pose."""
+        env, mdp = self.envs[j], self.cfg.mdp
+        return DecisionContext(map=env.point_map, position_ned=self.positions[j], origin_ned=env.origin_ned,
+                               c_step_m=mdp.c_step_m, planar=mdp.planar, step=self.episodes[j]["length"])
+
     def _new_episode(self, j: int) -> None:
         seed = int(self.rng.integers(0, self.cfg.train.eval_seed_start))   # never a held-out evaluation seed
-        self.obs[j], _ = self.envs[j].reset(seed=seed)
+        self.obs[j], info = self.envs[j].reset(seed=seed)
+        self.positions[j] = np.asarray(info["position_ned"], np.float64)
         self.windows[j].reset()
-        self.episodes[j] = {"seed": seed, "return": 0.0, "length": 0, "new_points": 0,
-                            "epsilon": self.epsilons[j], "env": j}
+        planner = self.planners[j]
+        if planner is not None:
+            planner.reset(seed)
+        self.episodes[j] = {"seed": seed, "return": 0.0, "length": 0, "new_points": 0, "env": j,
+                            "epsilon": self.epsilons[j] if planner is None else 0.0,   # a planner takes no random move
+                            "policy": planner.name if planner is not None else "network"}

@@ -222,7 +222,7 @@ def train_distributed(cfg: Config, run_dir: pathlib.Path, *, resume: bool = Fals
     seconds of this session, or once ``stop_event`` (a ``threading.Event``) is set; then writes the
     checkpoint, the policy and summary.json. Ctrl-C writes the checkpoint and re-raises."""
     from policy.apex import ray_environment
-    from policy.apex.actor import actor_rungs
+    from policy.apex.actor import actor_rungs, demonstrated
     ray_environment(cfg.apex.address)               # effective if nothing imported ray yet
     from policy.apex.remote import Fleet, connect, disconnect
     from policy.files import save_policy
@@ -249,8 +249,12 @@ def train_distributed(cfg: Config, run_dir: pathlib.Path, *, resume: bool = Fals
         me.log.close()
         raise
     bar = _Progress(progress, tc.total_steps, c.step)
+    flown = [demonstrated(i, len(rungs), ax.workers, ax.demonstrator_envs if ax.demonstrator else 0)
+             for i, rungs in enumerate(epsilons)]
+    ladder = " | ".join(", ".join(ax.demonstrator if d else f"{e:.3g}" for e, d in zip(rungs, flags))
+                        for rungs, flags in zip(epsilons, flown))
     bar.write(f"Ape-X: {ready} of {ax.workers} actors ready on {info['nodes']} Ray node(s) ({info['cpus']:.0f} CPUs) at "
-              f"{info['address']}; ε {' | '.join(', '.join(f'{e:.3g}' for e in rungs) for rungs in epsilons)}")
+              f"{info['address']}; ε {ladder}")
     lost0, replaced0 = c.lost_batches, c.actors_replaced
     session_t0, wall0 = time.perf_counter(), c.wall_time
     interrupted = False
