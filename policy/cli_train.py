@@ -85,6 +85,9 @@ def _where(args, cfg) -> bool:
         cfg.apex.workers = args.workers
     if args.address is not None:
         cfg.apex.address = args.address
+    if cfg.apex.demonstrator and cfg.apex.workers == 0:
+        raise CommandError(f"apex.demonstrator={cfg.apex.demonstrator} flies Ape-X actors' envs: it needs --workers N "
+                           "(N >= 1)", status=2)
     return any(v is not None for v in (args.steps, args.workers, args.address))
 
 

@@ -77,3 +77,14 @@ def test_resume_without_checkpoint_is_a_clear_error(tmp_path, tiny_config):
     tiny_config(tmp_path).dump(run / "config.yaml")
     assert main(["--resume", str(run), "--no-progress"]) == 1
     assert main(["--resume", str(tmp_path / "nowhere")]) == 2
+
+
+def test_a_demonstrator_without_ape_x_actors_is_a_clear_error(tmp_path, tiny_config, capsys):
+    """`apex.demonstrator` flies actors' envs; the single-process loop has none, so it is refused, not ignored."""
+    from policy.cli_train import main
+    tiny_config(tmp_path).dump(tmp_path / "tiny-run.yaml")
+    assert main(["--config", str(tmp_path / "tiny-run.yaml"), "--set", "apex.demonstrator=nbv",
+                 "--out", str(tmp_path / "run"), "--no-progress"]) == 2
+    assert capsys.readouterr().err.strip() == ("aerolidar train: apex.demonstrator=nbv flies Ape-X actors' envs: "
+                                               "it needs --workers N (N >= 1)")
+    assert not (tmp_path / "run").exists()
