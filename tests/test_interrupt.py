@@ -1,5 +1,6 @@
-"""Stopping `aerolidar evaluate --mavlink` with SIGTERM (or Ctrl-C): the flight in the air lands, the child
-simulator stops, and the cut-short flight is not scored as an episode."""
+"""Stopping commands that start a child simulator with SIGTERM (as `kill`, `timeout` or a scheduler do):
+`aerolidar evaluate --mavlink` lands the flight in the air, stops the simulator and scores nothing of the
+cut-short flight; `aerolidar demo` stopped while its simulator boots stops the simulator too."""
 import json
 import os
 import pathlib
@@ -24,6 +25,15 @@ def _sims_of(instance: int) -> list[int]:
     return pids
 
 
+def _stop(proc: subprocess.Popen, instance: int) -> None:
+    """A failed test's cleanup: end the command and any simulator of ``instance`` it left behind."""
+    if proc.poll() is None:
+        proc.kill()
+        proc.wait()
+    for pid in _sims_of(instance):
+        os.kill(pid, signal.SIGKILL)
+
+
 def test_sigterm_lands_the_flight_stops_the_simulator_and_scores_nothing(tmp_path, sim_instance):
     cfg = make_tiny_config(tmp_path, "lidar.model=vlp16", "lidar.elevations_deg=[]", "lidar.azimuth_resolution_deg=0.8")
     cfg.dump(tmp_path / "flight.yaml")
@@ -42,13 +52,37 @@ def test_sigterm_lands_the_flight_stops_the_simulator_and_scores_nothing(tmp_pat
         proc.send_signal(signal.SIGTERM)
         _, err = proc.communicate(timeout=90)
     finally:
-        if proc.poll() is None:
-            proc.kill()
-    assert proc.returncode == 130, err[-2000:]
+        returncode = proc.poll()
+        sims_left = _sims_of(sim_instance)
+        _stop(proc, sim_instance)
+    assert returncode == 130, err[-2000:]
     assert err.strip().endswith("aerolidar evaluate: interrupted"), err[-2000:]
     summary = json.loads((flight / "summary.json").read_text())
     assert summary["status"] == "interrupted" and summary["steps"] < 300 and summary["landing"] is not None
     assert not (out / "flights" / f"greedy-{cfg.train.eval_seed_start + 1}").exists()   # no next flight
     assert not (out / "table.md").exists() and not (out / "episodes.csv").exists()         # no episode scored
-    assert _sims_of(sim_instance) == [], "the child simulator outlived evaluate"
-    assert os.path.isdir(flight)
+    assert sims_left == [], "the child simulator outlived evaluate"
+
+
+def test_sigterm_while_the_demos_simulator_boots_stops_it(tmp_path, sim_instance):
+    """Before the flight no controller holds SIGTERM: Python's default would end demo and orphan the simulator."""
+    out = tmp_path / "demo"
+    proc = subprocess.Popen([sys.executable, "-m", "aerolidar", "demo", "--instance", str(sim_instance), "--steps", "5",
+                             "--policy", "greedy", "--out", str(out)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        t0 = time.monotonic()
+        while not _sims_of(sim_instance):
+            assert proc.poll() is None, proc.communicate()[1][-2000:]
+            assert time.monotonic() - t0 < 60, "demo started no simulator in 60 s"
+            time.sleep(0.05)
+        proc.send_signal(signal.SIGTERM)
+        _, err = proc.communicate(timeout=60)
+    finally:
+        returncode = proc.poll()
+        time.sleep(0.5)                       # an orphaned simulator would still be running
+        sims_left = _sims_of(sim_instance)
+        _stop(proc, sim_instance)
+    assert not (out / "fly.log").exists(), "the flight had started: the signal came too late for this test"
+    assert returncode == 130 and err.strip().endswith("aerolidar demo: interrupted"), err[-2000:]
+    assert sims_left == [], "the child simulator outlived demo"
