@@ -129,6 +129,7 @@ def _run(args, cfg) -> int:
         fly_names = {label: _flyable(n, out / "policies" / label)
                      for label, n in zip(policies, names + [str(d / "policy.pt") for d in runs.values()])}
     seeds = ev.eval_seeds(cfg, args.episodes)
+    n_fly = len(seeds) if args.mavlink_episodes is None else min(args.mavlink_episodes, len(seeds))
     env = _env(ecfg)
     results: dict[str, list] = {}
     try:
@@ -139,7 +140,6 @@ def _run(args, cfg) -> int:
                   f"{s['coverage_3t'][0]:.3f} at {args.long}T, collisions {s['collision'][0]:.2f}", flush=True)
         if args.mavlink or args.mavlink_only:
             from policy.evaluate_mavlink import fly_episodes
-            n_fly = len(seeds) if args.mavlink_episodes is None else min(args.mavlink_episodes, len(seeds))
             for label, spec in fly_names.items():
                 results[f"{label} (mavlink)"] = fly_episodes(spec, ecfg, env, seeds[:n_fly], label,
                                                              steps=args.mavlink_steps or t_steps,
@@ -151,10 +151,9 @@ def _run(args, cfg) -> int:
         if (out / "flights").is_dir():
             from policy.evaluate_mavlink import report_links
             reports = "\nFlight reports of the MAVLink flights:\n\n" + "\n".join(report_links(out / "flights", out)) + "\n"
-        (out / "table.md").write_text(
-            f"Held-out scene seeds {seeds[0]}..{seeds[-1]} ({len(seeds)} per policy in process); T = {t_steps}, "
-            f"episodes flown on to {args.long}T = {t_steps * args.long}; reward = Eq. 6-8; mean [95% interval].\n\n{table}\n"
-            + reports)
+        mavlink = (n_fly, args.mavlink_steps or t_steps) if args.mavlink or args.mavlink_only else None
+        (out / "table.md").write_text(_table_header(seeds, t_steps, args.long, not args.mavlink_only, mavlink)
+                                      + f"\n\n{table}\n" + reports)
         ev.write_episodes_csv(out / "episodes.csv", results)
         ev.save_curves(out / "curves.npz", results)
         (out / "summary.json").write_text(json.dumps({"seeds": seeds, "mission_steps": t_steps,
@@ -167,6 +166,21 @@ def _run(args, cfg) -> int:
         env.close()
     print(f"wrote {out}")
     return 0
+
+
+def _table_header(seeds: list[int], t_steps: int, long: int, in_process: bool, mavlink: tuple[int, int] | None) -> str:
+    """What table.md's rows were flown on: the in-process episodes' seeds and horizon, and the MAVLink
+    flights' (``mavlink``: flights per policy, steps per flight; their "coverage at KT" is at their last step)."""
+    parts = []
+    if in_process:
+        parts.append(f"In process: held-out scene seeds {seeds[0]}..{seeds[-1]} ({len(seeds)} per policy), T = {t_steps}, "
+                     f"episodes flown on to {long}T = {t_steps * long}.")
+    if mavlink is not None:
+        n, steps = mavlink
+        at = "" if steps == t_steps * long else f"; their coverage at {long}T is the coverage after {steps} steps"
+        parts.append(f"MAVLink (`aerolidar sim` + `aerolidar fly`, safety layer on): seeds {seeds[0]}..{seeds[n - 1]} "
+                     f"({n} per policy), {steps} steps per flight, T = {t_steps}{at}.")
+    return " ".join(parts + ["Reward = Eq. 6-8; mean [95% interval]."])
 
 
 def _episodes(env, pol, label: str, seeds: list[int], t_steps: int, long: int, progress: bool) -> list:

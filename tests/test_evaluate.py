@@ -158,3 +158,18 @@ def test_mavlink_flights_of_a_training_run_fly_its_policy_exported(tiny, tmp_pat
     assert flown.endswith("run.json") and (tmp_path / "policies" / "run.onnx").is_file()
     assert load_policy(flown, cfg).act({"matrices": np.zeros((2, cfg.perception.n_rows, cfg.perception.m_cols),
                                                                 np.float32), "position": np.zeros(3, np.float32)}) in range(7)
+
+
+def test_the_tables_header_says_what_each_kind_of_row_was_flown_on():
+    """A MAVLink-only table names its flights, not 20 in-process episodes; a flight shorter than K·T says
+    that its "coverage at KT" column is the coverage at its last step."""
+    from policy.cli_evaluate import _table_header
+    seeds = list(range(1000000, 1000020))
+    both = _table_header(seeds, 100, 3, True, (3, 300))
+    assert both.startswith("In process: held-out scene seeds 1000000..1000019 (20 per policy), T = 100, episodes "
+                           "flown on to 3T = 300. MAVLink")
+    assert "seeds 1000000..1000002 (3 per policy), 300 steps per flight, T = 100." in both and "after" not in both
+    short = _table_header(seeds, 100, 3, False, (3, 100))
+    assert short.startswith("MAVLink") and "In process" not in short
+    assert "100 steps per flight, T = 100; their coverage at 3T is the coverage after 100 steps." in short
+    assert _table_header(seeds, 100, 1, True, None).endswith("flown on to 1T = 100. Reward = Eq. 6-8; mean [95% interval].")
