@@ -173,7 +173,10 @@ def test_epsilon_greedy_and_the_apex_actor_take_allowed_moves_only(tiny_config, 
     assert list(epsilon_greedy(net, obs_list, 0.0, rng, 7)) == best
     actor = Actor(cfg.to_dict(), 0, [1.0, 0.0], [3, 4])
     try:
-        assert all(allowed[i, a] for i, a in enumerate(actor._act(obs_list[:2], [1.0, 0.0])))
+        real = actor.obs[:2]
+        actor.obs[:2] = obs_list[:2]                       # env 0 explores (ε 1), env 1 is greedy (ε 0)
+        assert all(allowed[i, a] for i, a in enumerate(actor._act([0, 1])))
+        actor.obs[:2] = real
         exp = actor.collect(2 * cfg.mdp.max_steps)
         assert not any(ep["collision"] for ep in exp.episodes)
     finally:
