@@ -14,7 +14,7 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 
 from mission.config import Config
-from mission.decision.interface import DecisionContext, Policy
+from mission.decision.interface import Policy
 
 METRICS = ("reward", "new_points", "coverage", "coverage_3t", "collision", "collision_3t", "path_length_m",
            "steps", "stuck_fraction")
@@ -85,9 +85,7 @@ def run_episode(env, policy: Policy, seed: int, keep_cloud: bool = False, missio
     stuck, collided_at, steps = 0, None, 0
     done = False
     while not done:
-        ctx = DecisionContext(map=base.point_map, position_ned=path[-1], origin_ned=base.origin_ned,
-                              c_step_m=cfg.mdp.c_step_m, planar=cfg.mdp.planar, step=steps)
-        obs, reward, terminated, truncated, info = env.step(int(policy.act(obs, ctx)))
+        obs, reward, terminated, truncated, info = env.step(int(policy.act(obs, base.decision_context())))
         steps += 1
         rewards.append(float(reward))
         news.append(int(info["new_points"]))

@@ -45,6 +45,7 @@ from gymnasium import spaces
 
 from mission.actions import action_count, displacement
 from mission.config import Config, load_config
+from mission.decision.interface import DecisionContext
 from mission.perception import Observer, PointMap
 from mission.perception.explorer import HEIGHT_FLOOR, grid_shape
 from sim import ENV_ID          # the package registers the env with gymnasium
@@ -253,6 +254,13 @@ class LidarMappingEnv(gym.Env):
     @property
     def point_map(self) -> PointMap:
         return self._map
+
+    def decision_context(self) -> DecisionContext:
+        """What a planner deciding the next step sees: the onboard map O_t, the vehicle's position, the mission
+        origin o (both absolute NED) and the number of steps taken (evaluation and Ape-X demonstrators)."""
+        mdp = self.cfg.mdp
+        return DecisionContext(map=self._map, position_ned=self._vehicle.position_ned, origin_ned=self.origin_ned,
+                               c_step_m=mdp.c_step_m, planar=mdp.planar, step=self._t)
 
     @property
     def coverage_tracker(self) -> CoverageTracker:

@@ -24,7 +24,6 @@ import numpy as np
 import torch
 
 from mission.config import build_config
-from mission.decision.interface import DecisionContext
 from policy import networks
 from policy.dqn import random_allowed, shielded, shielded_argmax
 from policy.networks import QNetwork, spec_from_config
@@ -124,7 +123,6 @@ class Actor:
             from policy.baselines import make_policy
             flags = demonstrated(self.index, len(self.envs), ax.workers, ax.demonstrator_envs)
             self.planners = [make_policy(ax.demonstrator, self.cfg, seed=None) if f else None for f in flags]
-        self.positions: list[np.ndarray] = [np.zeros(3) for _ in self.epsilons]   # NED, for the planners
         self.weights_version = -1
         self._turn = 0                                                   # the env whose step comes next
         self.obs: list[dict] = [{} for _ in self.epsilons]
@@ -150,7 +148,6 @@ class Actor:
             for j, a in zip(active, self._act(active)):
                 taken += 1
                 next_obs, reward, terminated, truncated, info = self.envs[j].step(a)
-                self.positions[j] = np.asarray(info["position_ned"], np.float64)
                 done_items += self.windows[j].push(self.obs[j], a, float(reward), next_obs, terminated, truncated)
                 ep = self.episodes[j]
                 ep["return"] += float(reward)
@@ -199,7 +196,7 @@ class Actor:
                    if x else -1 for o, x in zip(observations, explore)]
         for i, j in enumerate(envs):
             if self.planners[j] is not None:
-                actions[i] = int(self.planners[j].act(observations[i], self._context(j)))
+                actions[i] = int(self.planners[j].act(observations[i], self.envs[j].decision_context()))
         greedy = [i for i, x in enumerate(explore) if not x and actions[i] < 0]
         if greedy:
             with torch.inference_mode():
@@ -209,16 +206,9 @@ class Actor:
                 actions[i] = int(a)
         return actions
 
-    def _context(self, j: int) -> DecisionContext:
-        """What a planner flying env ``j`` sees: the env's onboard map and the vehicle's pose."""
-        env, mdp = self.envs[j], self.cfg.mdp
-        return DecisionContext(map=env.point_map, position_ned=self.positions[j], origin_ned=env.origin_ned,
-                               c_step_m=mdp.c_step_m, planar=mdp.planar, step=self.episodes[j]["length"])
-
     def _new_episode(self, j: int) -> None:
         seed = int(self.rng.integers(0, self.cfg.train.eval_seed_start))   # never a held-out evaluation seed
-        self.obs[j], info = self.envs[j].reset(seed=seed)
-        self.positions[j] = np.asarray(info["position_ned"], np.float64)
+        self.obs[j], _ = self.envs[j].reset(seed=seed)
         self.windows[j].reset()
         planner = self.planners[j]
         if planner is not None:
